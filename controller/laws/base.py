@@ -1,0 +1,35 @@
+"""What every control law offers the loop.
+
+`step(xr_m, x_m) -> current_a` is flat float arithmetic: no allocation, no logging,
+no exceptions. The law owns its filters and its integrator (with anti-windup against
+`current_limit_a`). The terms users want to see are plain attributes, updated by
+every step, for telemetry: `u_p1`, `u_p2`, `integral` (NCTF) or the PD and
+observer terms (PDDO), always under these three names (0.0 where meaningless).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+
+class Law(ABC):
+    #: protocol name: "ar-cm", "cm", "pddo-a", "pddo-b"
+    name: str = ""
+
+    def __init__(self, period_s: float, current_limit_a: float) -> None:
+        self.period_s = float(period_s)
+        self.current_limit_a = float(current_limit_a)
+        self.u_p1 = 0.0
+        self.u_p2 = 0.0
+        self.integral = 0.0
+
+    @abstractmethod
+    def reset(self, xr_m: float, x_m: float) -> None:
+        """Forget all state (filters, integrator) so that the next step starts
+        bumplessly from error `xr_m - x_m` at rest. Called on enable and on a law
+        switch; not tick-safe."""
+
+    @abstractmethod
+    def step(self, xr_m: float, x_m: float) -> float:
+        """One period: reference and measured position [m] -> current command [A],
+        already clamped to +-current_limit_a."""
