@@ -1,0 +1,49 @@
+"""The `nctf` command line. Each subcommand is a module `tools/<module>.py` that defines
+`add_arguments(parser)` and `run(args) -> int`; modules are imported only when their
+subcommand runs, so `nctf --help` stays fast and a broken tool cannot break the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("tools.demo", "the main job on the emulated stage"),
+    "design": ("tools.design", "run the open-loop experiment and build the NCTF design (section 3.2)"),
+    "analyze": ("tools.analyze", "linear analysis: stability chart, poles, disturbance response (eq. 3)"),
+    "experiment": ("tools.experiment", "reproduce the paper's experiments on the emulated stage"),
+    "bench": ("tools.bench", "benchmarks: law step cost, simulation speed, loop timing, drivers"),
+    "serve": ("tools.serve", "run the real-time controller service"),
+    "client": ("tools.client", "command a running service"),
+    "record": ("tools.record", "record telemetry from a running service to a file"),
+    "plot": ("tools.plot", "plot a recorded telemetry file"),
+    "emulate": ("tools.emulate", "run the emulated stage as devices (pty + CAN)"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="nctf", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        if argv and argv[0] not in ("-h", "--help"):
+            parser.print_usage(sys.stderr)
+            print(f"nctf: unknown command {argv[0]!r}; known: {', '.join(COMMANDS)}", file=sys.stderr)
+            return 2
+        parser.print_help()
+        return 0
+    name, rest = argv[0], argv[1:]
+    module = importlib.import_module(COMMANDS[name][0])
+    cmd_parser = argparse.ArgumentParser(prog=f"nctf {name}", description=COMMANDS[name][1])
+    module.add_arguments(cmd_parser)
+    args = cmd_parser.parse_args(rest)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
