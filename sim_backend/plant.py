@@ -2,9 +2,11 @@
 with LuGre friction (sim_backend.friction), the +-6 A / +-40 V amplifier and the
 1.24 nm interferometer (quantisation + optional gaussian noise).
 
-Integration: semi-implicit (symplectic) Euler for x, v in sub-steps of at most
-period_s / substeps; the stiff bristle state z is advanced with the exact exponential
-solution for constant v over each sub-step. `advance()` is the hot path: flat float
+Integration, in sub-steps of at most period_s / substeps: the stiff bristle state z is
+advanced with the exact exponential solution for constant v, then v with the force of
+the new z (semi-implicit / symplectic Euler on the (z, v) pair); x is the trapezoidal
+quadrature of v (no force depends on x, so this only removes the half-sub-step lag of
+x += v_new h: 5x smaller position error at the same cost). `advance()` is the hot path: flat float
 arithmetic on locals, math.exp only.
 """
 
@@ -190,7 +192,7 @@ class FrictionStage:
                     i = ilim
                 elif i < -ilim:
                     i = -ilim
-            # eq. 1, semi-implicit Euler: v first, then x with the new v
+            # eq. 1: v with the force of the new z, x by trapezoid on v
             vn = v + (kf * i - cn * v - f + fd) * hm
             x += (v + vn) * h2
             v = vn
