@@ -1,0 +1,229 @@
+"""The NCTF design procedure of section 3.2 (steps I-IV), as functions of a recorded
+open-loop experiment.
+
+I   NCT: drive the mechanism open-loop with a designed current pulse, remove the input,
+    and read the deceleration part as speed against remaining distance to the stopping
+    point, h(s). Near the origin replace it by the line of slope beta (e_L where they
+    meet). PI gains Kp = 2 zeta wn / K, Ki = wn^2 / K, with K identified from the
+    same record (initial acceleration per ampere, eq. 1 fitted by least squares).
+II  delta-block: the deceleration along the NCT, e''_delta = (d e'_NCT / d e) e'_NCT
+    (eq. 2), approximated by a polygonal line, slope delta = beta near the origin.
+III Td = 1/(2 beta).
+IV  lambda = 1/(n beta).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from controller.design_data import NctfDesign
+from hal.errors import DesignError
+
+
+@dataclass(frozen=True)
+class PulsePlan:
+    current_a: float        # pulse amplitude (sign gives the direction)
+    duration_s: float       # pulse length; then zero input
+    record_s: float         # total record length
+    predicted_peak_speed_m_per_s: float
+    predicted_travel_m: float  # signed displacement from the start, nominal model
+
+
+def plan_pulse(*, mass_kg: float, force_constant_n_per_a: float, viscous_n_s_per_m: float, coulomb_n: float,
+               peak_speed_m_per_s: float = 0.03, current_a: float = 2.0, start_m: float = 0.0,
+               travel_limit_m: float = 20e-3, record_s: float | None = None) -> PulsePlan:
+    """Design the open-loop pulse from nominal parameters (Table 1) so that the table
+    reaches `peak_speed_m_per_s`, and predict where it stops. Raises DesignError if the
+    predicted travel leaves +-travel_limit_m (with a 10 % margin on the prediction)."""
+    m, kf, cn, fc = mass_kg, force_constant_n_per_a, viscous_n_s_per_m, coulomb_n
+    drive_n = kf * abs(current_a) - fc
+    if drive_n <= 0:
+        raise DesignError(f"pulse current {current_a} A cannot overcome Coulomb friction {fc} N")
+    v_inf = drive_n / cn if cn > 0 else math.inf
+    if peak_speed_m_per_s >= v_inf:
+        raise DesignError(f"peak speed {peak_speed_m_per_s} m/s unreachable with {current_a} A (terminal {v_inf:.3g} m/s)")
+    tau = m / cn if cn > 0 else math.inf
+    # eq. 1 with constant drive: v(t) = v_inf (1 - exp(-t/tau))
+    t_p = -tau * math.log(1.0 - peak_speed_m_per_s / v_inf) if cn > 0 else peak_speed_m_per_s * m / drive_n
+    s_acc = v_inf * (t_p - tau * (1.0 - math.exp(-t_p / tau))) if cn > 0 else 0.5 * peak_speed_m_per_s * t_p
+    v0 = peak_speed_m_per_s
+    # coasting with zero input: m v' = -cn v - fc, stopping distance and time
+    if cn > 0 and fc > 0:
+        s_dec = (m / cn) * (v0 - (fc / cn) * math.log1p(cn * v0 / fc))
+        t_dec = (m / cn) * math.log1p(cn * v0 / fc)
+    elif fc > 0:
+        s_dec = m * v0 * v0 / (2 * fc)
+        t_dec = m * v0 / fc
+    else:
+        raise DesignError("no friction: the table would not stop; give a Coulomb friction estimate")
+    sign = 1.0 if current_a > 0 else -1.0
+    travel = sign * (s_acc + s_dec)
+    end = start_m + 1.1 * travel
+    if abs(end) > travel_limit_m:
+        raise DesignError(
+            f"open-loop experiment refused: predicted stop at {1e3 * (start_m + travel):.2f} mm "
+            f"(+10 % margin {1e3 * end:.2f} mm) leaves the travel range +-{1e3 * travel_limit_m:.1f} mm; "
+            f"lower the peak speed, or start from the other side")
+    rec = record_s if record_s is not None else t_p + 1.3 * t_dec + 0.2
+    return PulsePlan(current_a=float(current_a), duration_s=t_p, record_s=rec,
+                     predicted_peak_speed_m_per_s=v0, predicted_travel_m=travel)
+
+
+@dataclass(frozen=True)
+class Identified:
+    gain_m_per_s2_per_a: float     # K = Kf/M
+    alpha_1_per_s: float           # cn/M
+    friction_m_per_s2: float       # Fc/M
+    x_stop_m: float
+
+
+def smooth_derivatives(t_s: np.ndarray, x_m: np.ndarray, window_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration by Savitzky-Golay differentiation of the quantised
+    position (cubic, window ~window_s)."""
+    dt = float(t_s[1] - t_s[0])
+    w = max(7, int(round(window_s / dt)) | 1)
+    v = savgol_filter(x_m, w, 3, deriv=1, delta=dt)
+    a = savgol_filter(x_m, 2 * w + 1, 3, deriv=2, delta=dt)
+    return v, a
+
+
+def identify(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, guard_s: float = 0.01,
+             v_min_m_per_s: float = 2e-3) -> Identified:
+    """Fit eq. 1, a = K i - alpha v - f sign(v), by least squares over the sliding part
+    of the record, away (guard_s) from the current switches."""
+    v, a = smooth_derivatives(t_s, x_m)
+    switch = np.flatnonzero(np.diff(i_applied_a) != 0.0)
+    ok = np.abs(v) > v_min_m_per_s
+    for j in switch:
+        ok &= np.abs(t_s - t_s[j]) > guard_s
+    ok[: int(guard_s / (t_s[1] - t_s[0]))] = False
+    if ok.sum() < 20:
+        raise DesignError("open-loop record too short or too slow to identify the plant gain")
+    A = np.column_stack([i_applied_a[ok], -v[ok], -np.sign(v[ok])])
+    (k, alpha, f), *_ = np.linalg.lstsq(A, a[ok], rcond=None)
+    if not k > 0:
+        raise DesignError(f"identified plant gain K = {k:.3g} is not positive: check the current sign and wiring")
+    return Identified(float(k), float(alpha), float(f), float(x_m[-1]))
+
+
+def measured_nct(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The deceleration part of the record: remaining distance s >= 0 to the stopping
+    point, speed v >= 0 and deceleration d >= 0, ordered by s (design step I)."""
+    v, a = smooth_derivatives(t_s, x_m)
+    off = np.flatnonzero(i_applied_a != 0.0)
+    if off.size == 0:
+        raise DesignError("the open-loop record has no current pulse")
+    j0 = int(off[-1]) + 1
+    sign = 1.0 if x_m[-1] >= x_m[0] else -1.0
+    vs = sign * v[j0:]
+    moving = np.flatnonzero(vs > 0)
+    if moving.size == 0:
+        raise DesignError("the table did not move in the open-loop experiment")
+    j1 = int(moving[-1])
+    stopped = vs[j1:]
+    if stopped.size < 10:
+        raise DesignError("the table had not stopped by the end of the open-loop record; lengthen it")
+    x_stop = float(np.median(x_m[j0 + j1:]))
+    s = sign * (x_stop - x_m[j0:j0 + j1 + 1])
+    speed = vs[: j1 + 1]
+    decel = -sign * a[j0:j0 + j1 + 1]
+    order = np.argsort(s)
+    s, speed, decel = s[order], speed[order], decel[order]
+    keep = s > 0
+    return s[keep], speed[keep], decel[keep]
+
+
+def build_nct(s_m: np.ndarray, v_m_per_s: np.ndarray, beta_1_per_s: float, n_points: int = 40) -> tuple[list[float], list[float], float]:
+    """Tabulate h(s): the measured curve made monotonic, on a geometric grid, with the
+    line beta*s from the origin to e_L where it meets the curve."""
+    v_mono = np.maximum.accumulate(v_m_per_s)
+    s_max = float(s_m[-1])
+    # e_L: first s where the line beta*s reaches the measured curve
+    cross = np.flatnonzero(beta_1_per_s * s_m >= v_mono)
+    if cross.size == 0:
+        raise DesignError(f"the line of slope beta = {beta_1_per_s} 1/s never meets the measured NCT; lower beta")
+    j = int(cross[0])
+    if j == 0:
+        e_l = float(s_m[0])
+    else:  # interpolate the crossing between samples j-1 and j
+        s0, s1 = s_m[j - 1], s_m[j]
+        d0 = beta_1_per_s * s0 - v_mono[j - 1]
+        d1 = beta_1_per_s * s1 - v_mono[j]
+        e_l = float(s0 + (s1 - s0) * (-d0) / (d1 - d0)) if d1 != d0 else float(s1)
+    grid = np.geomspace(e_l, s_max, n_points)
+    h = np.interp(grid, s_m, v_mono)
+    h[0] = beta_1_per_s * e_l
+    h = np.maximum.accumulate(h)
+    xs = [0.0] + [float(g) for g in grid]
+    ys = [0.0] + [float(y) for y in h]
+    # strictly increasing xs (geomspace is), ys non-decreasing
+    return xs, ys, e_l
+
+
+def build_delta_block(nct_e_m: list[float], nct_de_m_per_s: list[float], delta_1_per_s: float,
+                      speed_m_per_s: np.ndarray, decel_m_per_s2: np.ndarray, n_segments: int = 6) -> tuple[list[float], list[float]]:
+    """Polygonal delta-block (eq. 2): slope delta up to the NCT's line end v_L, then the
+    measured deceleration along the NCT, averaged in `n_segments` speed bins."""
+    v_l = nct_de_m_per_s[1]
+    v_max = nct_de_m_per_s[-1]
+    xs = [0.0, v_l]
+    ys = [0.0, delta_1_per_s * v_l]
+    edges = np.geomspace(max(2 * v_l, 1e-6), v_max, n_segments + 1)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (speed_m_per_s >= lo) & (speed_m_per_s < hi)
+        if sel.sum() < 5:
+            continue
+        xs.append(float(np.median(speed_m_per_s[sel])))
+        ys.append(float(max(0.0, np.median(decel_m_per_s2[sel]))))
+    return xs, ys
+
+
+def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, beta_1_per_s: float = 110.0,
+                       n: int = 3, zeta: float = 0.565, wn_rad_per_s: float = 45.74, source: str = "") -> tuple[NctfDesign, dict]:
+    """Steps I-IV from one open-loop record. Returns the design and the intermediate
+    data (for the figure and the report)."""
+    ident = identify(t_s, x_m, i_applied_a)
+    s, speed, decel = measured_nct(t_s, x_m, i_applied_a)
+    nct_e, nct_de, e_l = build_nct(s, speed, beta_1_per_s)
+    delta = beta_1_per_s  # section 3.2 II: same inclination as the NCT
+    d_de, d_dde = build_delta_block(nct_e, nct_de, delta, speed, decel)
+    k = ident.gain_m_per_s2_per_a
+    design = NctfDesign(
+        beta_1_per_s=beta_1_per_s, delta_1_per_s=delta, td_s=1.0 / (2.0 * beta_1_per_s), n=n,
+        lambda_s=1.0 / (n * beta_1_per_s), zeta=zeta, wn_rad_per_s=wn_rad_per_s, gain_m_per_s2_per_a=k,
+        kp_a_s_per_m=2.0 * zeta * wn_rad_per_s / k, ki_a_per_m=wn_rad_per_s ** 2 / k,
+        nct_e_m=nct_e, nct_de_m_per_s=nct_de, delta_de_m_per_s=d_de, delta_dde_m_per_s2=d_dde, source=source)
+    info = {"identified": ident, "e_l_m": e_l, "s_m": s, "speed_m_per_s": speed, "decel_m_per_s2": decel}
+    return design, info
+
+
+def open_loop_experiment(axis, plan: PulsePlan, period_s: float, *, travel_limit_m: float = 20e-3,
+                         delay_periods: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run the designed pulse on `axis` (configured, inactive) under the virtual clock.
+    Returns t [s], measured x [m] and the current applied [A] at each sample (the
+    command delayed by `delay_periods`, eq. 3). The axis is disabled on every exit; a
+    position beyond the travel limit aborts with DesignError."""
+    n = int(round(plan.record_s / period_s))
+    n_pulse = int(round(plan.duration_s / period_s))
+    t = np.arange(n) * period_s
+    x = np.zeros(n)
+    cmd = np.zeros(n)
+    axis.enable()
+    try:
+        for k in range(n):
+            xk = axis.read()
+            if axis.fault_code:
+                raise DesignError(f"{axis.name}: fault during the open-loop experiment: {axis.fault_detail}")
+            if abs(xk) > travel_limit_m:
+                raise DesignError(f"open-loop experiment aborted: position {1e3 * xk:.2f} mm beyond +-{1e3 * travel_limit_m:.1f} mm")
+            x[k] = xk
+            cmd[k] = plan.current_a if k < n_pulse else 0.0
+            axis.write(cmd[k])
+    finally:
+        axis.disable()
+    applied = np.concatenate([np.zeros(delay_periods), cmd[:-delay_periods]]) if delay_periods else cmd
+    return t, x, applied

@@ -1,0 +1,117 @@
+"""`nctf design`: the paper's design procedure (section 3.2) on a backend: the open-loop
+experiment, the NCT, the delta-block, Td, lambda and the PI gains, written as a design
+file that the controller config points to; plus the Fig. 3a drawing."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from controller.design_data import save_design
+from controller import design_procedure as dp
+from hal import config as cfg
+from hal.errors import DesignError
+from hal.registry import make_axis
+from sim_backend.params import StageParams
+
+DEFAULT_OUT = "config/design/sim-default.toml"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--stage", default=None, help="TOML file with a [stage] table (default: the built-in emulated stage)")
+    p.add_argument("--backend", default="sim", help="HAL backend (only 'sim' runs under the virtual clock)")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"design file to write (default {DEFAULT_OUT})")
+    p.add_argument("--figure", default="docs/figures/design-nct.png", help="PNG of the NCT and delta-block (Fig. 3a)")
+    p.add_argument("--beta", type=float, default=110.0, help="NCT slope near the origin [1/s] (paper: 110)")
+    p.add_argument("--n", type=int, default=3, help="lambda = 1/(n beta) (paper: 3)")
+    p.add_argument("--zeta", type=float, default=0.565, help="PI design damping ratio (paper: 0.565)")
+    p.add_argument("--wn", type=float, default=45.74, help="PI design natural frequency [rad/s] (paper: 45.74)")
+    p.add_argument("--peak-speed", type=float, default=0.03, help="open-loop peak speed [m/s]")
+    p.add_argument("--current", type=float, default=2.0, help="open-loop pulse current [A]")
+    p.add_argument("--travel-limit", type=float, default=20e-3, help="refuse an experiment predicted beyond +- this [m]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--period", type=float, default=400e-6)
+
+
+def run_design(args: argparse.Namespace) -> tuple:
+    stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
+    if args.backend != "sim":
+        raise DesignError("the design experiment runs on the 'sim' backend under the virtual clock; "
+                          "on hardware record the pulse with the service and use design_from_record")
+    plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
+                         viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
+                         peak_speed_m_per_s=args.peak_speed, current_a=args.current,
+                         start_m=stage.initial_position_m, travel_limit_m=args.travel_limit)
+    axis = make_axis("sim", {}, params=stage, seed=args.seed)
+    axis.configure(args.period)
+    try:
+        t, x, i_applied = dp.open_loop_experiment(axis, plan, args.period, travel_limit_m=args.travel_limit,
+                                                  delay_periods=int(round(stage.delay_periods)))
+    finally:
+        axis.close()
+    source = "nctf design " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["design"] else "nctf design"
+    source += f" ({datetime.date.today().isoformat()})"
+    design, info = dp.design_from_record(t, x, i_applied, beta_1_per_s=args.beta, n=args.n, zeta=args.zeta,
+                                         wn_rad_per_s=args.wn, source=source)
+    return design, info, plan, (t, x, i_applied)
+
+
+def draw(design, info, path: str | Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    s, v = info["s_m"], info["speed_m_per_s"]
+    a1.plot(s * 1e3, v * 1e3, ".", ms=2, color="0.6", label="measured (open loop)")
+    a1.plot(np.array(design.nct_e_m) * 1e3, np.array(design.nct_de_m_per_s) * 1e3, "-", color="C0", label="NCT table")
+    e_l = info["e_l_m"]
+    a1.plot([0, e_l * 1e3], [0, design.beta_1_per_s * e_l * 1e3], "-", color="C3", lw=2, label=f"line beta = {design.beta_1_per_s:g} 1/s")
+    a1.set_xlabel("error e [mm]")
+    a1.set_ylabel("-e' [mm/s]")
+    a1.set_title(f"NCT (e_L = {e_l * 1e6:.2f} um)")
+    a1.legend(loc="lower right")
+    ins = a1.inset_axes([0.55, 0.35, 0.4, 0.3])
+    zoom = s < 5 * e_l
+    ins.plot(s[zoom] * 1e6, v[zoom] * 1e3, ".", ms=2, color="0.6")
+    ins.plot([0, e_l * 1e6], [0, design.beta_1_per_s * e_l * 1e3], "-", color="C3")
+    ins.set_xlim(0, 5 * e_l * 1e6)
+    ins.set_xlabel("um", fontsize=7)
+    ins.tick_params(labelsize=7)
+    a2.plot(v * 1e3, info["decel_m_per_s2"], ".", ms=2, color="0.6", label="measured deceleration")
+    a2.plot(np.array(design.delta_de_m_per_s) * 1e3, design.delta_dde_m_per_s2, "o-", color="C1", label="delta-block (polygon)")
+    a2.set_xlabel("-e' [mm/s]")
+    a2.set_ylabel("e''_delta [m/s^2]")
+    a2.set_title(f"delta-block (delta = {design.delta_1_per_s:g} 1/s)")
+    a2.legend(loc="lower right")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        design, info, plan, _ = run_design(args)
+    except DesignError as exc:
+        print(f"nctf design: {exc}", file=sys.stderr)
+        return 2
+    ident = info["identified"]
+    header = (f"NCTF design produced by the paper's procedure (section 3.2) on the {args.backend} backend.\n"
+              f"Regenerate with: {design.source}\n"
+              f"open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms; identified K = "
+              f"{ident.gain_m_per_s2_per_a:.4f} m/s^2/A, alpha = {ident.alpha_1_per_s:.3f} 1/s, "
+              f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um")
+    save_design(design, args.out, header=header)
+    if args.figure:
+        draw(design, info, args.figure)
+    print(header)
+    print(f"Kp = {design.kp_a_s_per_m:.2f} A s/m, Ki = {design.ki_a_per_m:.1f} A/m, Td = {design.td_s * 1e3:.3f} ms, "
+          f"lambda = {design.lambda_s * 1e3:.3f} ms")
+    print(f"wrote {args.out}" + (f" and {args.figure}" if args.figure else ""))
+    return 0
