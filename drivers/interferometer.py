@@ -1,0 +1,282 @@
+"""Laser-interferometer axis readout over a serial line (pyserial): one trigger byte per
+tick, one 10-byte position frame back (framing in drivers.interferometer_framing).
+Supplies the measured position y = x of eq. 1 to the loop, in metres.
+
+Hot path (`sample`): one write of a constant byte, reads into a preallocated buffer,
+no logging, no exceptions for device problems: a fault code and a constant detail.
+"""
+
+from __future__ import annotations
+
+import array
+import fcntl
+import os
+import select
+import termios
+import time
+
+from hal.errors import FAULT_BEAM, FAULT_NONE, FAULT_SENSOR, HalError
+from drivers.config import InterferometerConfig
+from drivers.interferometer_framing import (
+    FRAME_LEN, REQ_IDENTIFY, REQ_POSITION, REQ_STATUS, REQ_ZERO, ST_BEAM_OK, ST_GLITCH,
+    ST_NO_REF, ST_OVERFLOW, CountScale, FrameParser,
+)
+
+# bits on the wire for one request byte + one frame, 8N1 = 10 bits per byte
+WIRE_BITS_PER_SAMPLE = (1 + FRAME_LEN) * 10
+
+# constant details (tick-safe: no formatting in the hot path)
+D_TIMEOUT = "interferometer: no frame within the timeout"
+D_CRC = "interferometer: bad crc"
+D_SEQ = "interferometer: sequence number gap"
+D_GLITCH = "interferometer: glitch (velocity or signal error)"
+D_BEAM = "interferometer: beam / signal lost"
+D_OVERFLOW = "interferometer: count overflow"
+D_NO_REF = "interferometer: reference not set"
+D_IO = "interferometer: serial I/O error"
+D_CLOSED = "interferometer: port not open"
+
+_NO_ERR = 0
+_E_TIMEOUT = 1
+_E_CRC = 2
+_E_SEQ = 3
+_E_GLITCH = 4
+_BAD_DETAIL = (None, D_TIMEOUT, D_CRC, D_SEQ, D_GLITCH)
+
+
+def min_baudrate(period_s: float, share: float) -> int:
+    return int(WIRE_BITS_PER_SAMPLE / (share * period_s)) + 1
+
+
+class Interferometer:
+    """One interferometer axis board on a serial port.
+
+    `sample()` -> FAULT_NONE, FAULT_SENSOR or FAULT_BEAM; `position_m` is always the
+    last *good* position, `detail` says what went wrong, `bad_frames` counts them.
+    """
+
+    def __init__(self, cfg: InterferometerConfig) -> None:
+        self.cfg = cfg
+        self.device = f"interferometer {cfg.port}"
+        self.scale = CountScale(cfg.wavelength_vac_m, cfg.n_air, cfg.electronics, cfg.fold, cfg.invert)
+        self.m_per_count = self.scale.m_per_count
+        self._ser = None
+        self._fd = -1
+        self._parser = FrameParser()
+        self._inq = array.array("i", [0])
+        self._rl: list[int] = []
+        self._none: tuple = ()
+        self._timeout_s = cfg.frame_timeout_s
+        self._tolerance = cfg.bad_frame_tolerance
+        self._owed = 0           # triggers not answered yet
+        self._expected = -1      # next sequence number (-1: accept any, after a resync)
+        self._consecutive_bad = 0
+        self.position_m = 0.0
+        self.count = 0
+        self.status = 0
+        self.detail = ""
+        self.bad_frames = 0
+        self.late_frames = 0
+        self.identity = ""
+
+    # -- set-up (not tick-safe) ----------------------------------------------------
+    def open(self, period_s: float) -> None:
+        cfg = self.cfg
+        wire_s = WIRE_BITS_PER_SAMPLE / cfg.baudrate
+        if wire_s > cfg.max_period_share * period_s:
+            raise HalError(
+                f"baud rate {cfg.baudrate}: one request + frame takes {wire_s * 1e6:.0f} us on the wire, "
+                f"more than max_period_share = {cfg.max_period_share:g} of the {period_s * 1e6:.0f} us period; "
+                f"use at least {min_baudrate(period_s, cfg.max_period_share)} baud (default 3000000)",
+                code="config", device=self.device)
+        if cfg.frame_timeout_s >= period_s:
+            raise HalError(
+                f"frame_timeout_s = {cfg.frame_timeout_s * 1e6:.0f} us is not under the {period_s * 1e6:.0f} us period",
+                code="config", device=self.device)
+        import serial  # pyserial; imported here so framing users do not need it
+
+        try:
+            ser = serial.serial_for_url(cfg.port, baudrate=cfg.baudrate, bytesize=8, parity="N",
+                                        stopbits=1, timeout=0, write_timeout=cfg.startup_timeout_s,
+                                        exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise HalError(f"cannot open the serial port at {cfg.baudrate} baud: {exc}", device=self.device) from None
+        try:
+            fd = ser.fileno()
+        except Exception:  # noqa: BLE001 - URL handlers without a descriptor
+            ser.close()
+            raise HalError("the port has no file descriptor (URL handlers like loop:// cannot serve the loop)",
+                           device=self.device) from None
+        self._ser, self._fd = ser, fd
+        self._rl = [fd]
+        self.resync()
+
+    def close(self) -> None:
+        ser, self._ser, self._fd = self._ser, None, -1
+        if ser is not None:
+            try:
+                ser.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def resync(self) -> None:
+        """Forget pending answers and the sequence number (after a fault, at start)."""
+        if self._ser is not None:
+            self._ser.reset_input_buffer()
+        self._parser.reset()
+        self._owed = 0
+        self._expected = -1
+        self._consecutive_bad = 0
+
+    def _read_until(self, deadline: float, want_line: bool) -> bytes:
+        got = bytearray()
+        while time.monotonic() < deadline:
+            r, _, _ = select.select(self._rl, (), (), max(0.0, deadline - time.monotonic()))
+            if r:
+                got += os.read(self._fd, 256)
+                if want_line and b"\n" in got:
+                    break
+                if not want_line and len(got) >= FRAME_LEN and 0xA5 in got and len(got) - got.index(0xA5) >= FRAME_LEN:
+                    break
+        return bytes(got)
+
+    def identify(self) -> str:
+        self._require_open()
+        self.resync()
+        os.write(self._fd, REQ_IDENTIFY)
+        got = self._read_until(time.monotonic() + self.cfg.startup_timeout_s, want_line=True)
+        if b"\n" not in got:
+            raise HalError(
+                f"no answer to the identify request 'I' within {self.cfg.startup_timeout_s:g} s "
+                f"(got {len(got)} bytes: {got[:40].hex(' ') or 'nothing'}); check the port, cabling and baud rate",
+                device=self.device)
+        line = got.split(b"\n", 1)[0].decode("ascii", "replace").strip()
+        if self.cfg.identity_prefix and not line.startswith(self.cfg.identity_prefix):
+            raise HalError(f"identify answered {line!r}, expected it to start with {self.cfg.identity_prefix!r}",
+                           device=self.device)
+        self.identity = line
+        self.resync()
+        return line
+
+    def zero(self) -> None:
+        self._require_open()
+        os.write(self._fd, REQ_ZERO)
+
+    def read_status(self) -> tuple[int, int]:
+        """Status request 'S' -> (count, status); raises HalError naming what came back."""
+        self._require_open()
+        self.resync()
+        os.write(self._fd, REQ_STATUS)
+        got = self._read_until(time.monotonic() + self.cfg.startup_timeout_s, want_line=False)
+        p = self._parser
+        p.feed(got)
+        while p.next_frame():
+            if p.crc_ok:
+                self._expected = (p.seq + 1) & 0xFF
+                self.count, self.status = p.count, p.status
+                p.reset()
+                return p.count, p.status
+        raise HalError(
+            f"no valid status frame within {self.cfg.startup_timeout_s:g} s "
+            f"(got {len(got)} bytes: {got[:40].hex(' ') or 'nothing'})", device=self.device)
+
+    def check_status(self) -> None:
+        count, status = self.read_status()
+        problems = []
+        if not status & ST_BEAM_OK:
+            problems.append("beam / signal lost")
+        if status & ST_OVERFLOW:
+            problems.append("count overflow")
+        if status & ST_NO_REF and self.cfg.require_reference:
+            problems.append("reference not set")
+        if problems:
+            raise HalError(f"status 0x{status:02X}: {', '.join(problems)} (count {count})", code="sensor",
+                           device=self.device)
+        self.position_m = count * self.m_per_count
+
+    def _require_open(self) -> None:
+        if self._ser is None:
+            raise HalError("port not open", device=self.device)
+
+    # -- hot path --------------------------------------------------------------------
+    def sample(self) -> int:
+        """Trigger, read one frame; returns a FAULT_* code (tick-safe)."""
+        fd = self._fd
+        if fd < 0:
+            self.detail = D_CLOSED
+            return FAULT_SENSOR
+        p = self._parser
+        perf = time.perf_counter
+        deadline = perf() + self._timeout_s
+        err = _NO_ERR
+        answer = False
+        seen = False
+        try:
+            # late answers to earlier timed-out triggers are already waiting: take them first
+            fcntl.ioctl(fd, termios.FIONREAD, self._inq, True)
+            if self._inq[0] > 0:
+                p.commit(os.readv(fd, (p.tail(),)))
+            os.write(fd, REQ_POSITION)
+            self._owed += 1
+            while True:
+                while p.next_frame():
+                    seen = True
+                    if not p.crc_ok:
+                        err = _E_CRC
+                        continue
+                    seq = p.seq
+                    gap = self._expected >= 0 and seq != self._expected
+                    self._expected = (seq + 1) & 0xFF
+                    if self._owed > 0:
+                        self._owed -= 1
+                    if self._owed > 0:
+                        self.late_frames += 1        # answer to an earlier trigger: skip it
+                        continue
+                    answer = True
+                    status = p.status
+                    if not status & ST_BEAM_OK:
+                        self.detail = D_BEAM
+                        self.status = status
+                        return FAULT_BEAM            # never tolerated
+                    if status & ST_OVERFLOW:
+                        self.detail = D_OVERFLOW
+                        return FAULT_SENSOR          # the count is wrong: never tolerated
+                    if status & ST_NO_REF and self.cfg.require_reference:
+                        self.detail = D_NO_REF
+                        return FAULT_SENSOR
+                    if gap:
+                        err = _E_SEQ
+                    elif status & ST_GLITCH:
+                        err = _E_GLITCH
+                    else:
+                        err = _NO_ERR
+                        self.count = p.count
+                        self.status = status
+                        self.position_m = p.count * self.m_per_count
+                    break
+                if answer:
+                    break
+                remaining = deadline - perf()
+                if remaining <= 0.0:
+                    break
+                r, _, _ = select.select(self._rl, self._none, self._none, remaining)
+                if r:
+                    p.commit(os.readv(fd, (p.tail(),)))
+        except OSError:
+            self.detail = D_IO
+            self.bad_frames += 1
+            return FAULT_SENSOR
+        if not answer:
+            # in sync again if anything came; otherwise the last trigger may still answer late
+            self._owed = 0 if seen else 1
+            if err == _NO_ERR:
+                err = _E_TIMEOUT
+        if err == _NO_ERR:
+            self._consecutive_bad = 0
+            return FAULT_NONE
+        self.bad_frames += 1
+        self._consecutive_bad += 1
+        self.detail = _BAD_DETAIL[err]
+        if self._consecutive_bad > self._tolerance:
+            return FAULT_SENSOR
+        return FAULT_NONE
