@@ -110,23 +110,25 @@ def identify(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, guard
     return Identified(float(k), float(alpha), float(f), float(x_m[-1]))
 
 
-def measured_nct(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def measured_nct(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray,
+                 v_stop_m_per_s: float = 5e-6, guard_s: float = 0.015) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The deceleration part of the record: remaining distance s >= 0 to the stopping
     point, speed v >= 0 and deceleration d >= 0, ordered by s (design step I)."""
     v, a = smooth_derivatives(t_s, x_m)
     off = np.flatnonzero(i_applied_a != 0.0)
     if off.size == 0:
         raise DesignError("the open-loop record has no current pulse")
-    j0 = int(off[-1]) + 1
+    dt = float(t_s[1] - t_s[0])
+    j0 = int(off[-1]) + 1 + int(round(guard_s / dt))  # skip the smoothing transient of the switch-off
     sign = 1.0 if x_m[-1] >= x_m[0] else -1.0
     vs = sign * v[j0:]
-    moving = np.flatnonzero(vs > 0)
-    if moving.size == 0:
+    if vs.size == 0 or vs.max() <= v_stop_m_per_s:
         raise DesignError("the table did not move in the open-loop experiment")
-    j1 = int(moving[-1])
-    stopped = vs[j1:]
-    if stopped.size < 10:
+    peak = int(np.argmax(vs))
+    below = np.flatnonzero(vs[peak:] < v_stop_m_per_s)
+    if below.size == 0 or vs.size - (peak + int(below[0])) < 10:
         raise DesignError("the table had not stopped by the end of the open-loop record; lengthen it")
+    j1 = peak + int(below[0])
     x_stop = float(np.median(x_m[j0 + j1:]))
     s = sign * (x_stop - x_m[j0:j0 + j1 + 1])
     speed = vs[: j1 + 1]

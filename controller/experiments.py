@@ -1,0 +1,101 @@
+"""Closed-loop runs on the emulated stage under the virtual clock: the paper's
+positioning (step) and tracking (sine) experiments of section 4, one run at a time.
+A run is fully described by a `RunSpec`, so that it can be farmed out to a process
+pool and re-run exactly (the seed fixes the sensor noise)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.design_data import NctfDesign
+from controller.laws.registry import make_law
+from controller.loop import ControlLoop, run_virtual
+from controller.metrics import sine_metrics, step_metrics
+from controller.recorder import Recorder
+from controller.supervisor import Limits, Supervisor
+from controller.trajectory import Reference, Sine, Step
+from hal.registry import make_axis
+from sim_backend.params import StageParams
+
+
+@dataclass(frozen=True)
+class Input:
+    """A reference input: kind "step" (height_m) or "sine" (amplitude_m, frequency_hz)."""
+    name: str
+    kind: str
+    height_m: float = 0.0
+    amplitude_m: float = 0.0
+    frequency_hz: float = 0.0
+    record_s: float = 1.8
+
+
+#: the paper's inputs (section 4, Fig. 3b/3c)
+INPUTS: dict[str, Input] = {
+    "step_1mm": Input("step_1mm", "step", height_m=1e-3, record_s=1.8),
+    "step_5mm": Input("step_5mm", "step", height_m=5e-3, record_s=1.8),
+    "sine_1mm_0p5hz": Input("sine_1mm_0p5hz", "sine", amplitude_m=1e-3, frequency_hz=0.5, record_s=6.0),
+    "sine_50um_1hz": Input("sine_50um_1hz", "sine", amplitude_m=50e-6, frequency_hz=1.0, record_s=3.0),
+    "step_0p1mm": Input("step_0p1mm", "step", height_m=0.1e-3, record_s=1.0),
+    "sine_1mm_1hz": Input("sine_1mm_1hz", "sine", amplitude_m=1e-3, frequency_hz=1.0, record_s=3.0),
+}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    experiment: str      # "positioning", "tracking", "lambda"
+    condition: str       # "default", "mass_x2", "friction_x4"
+    input: str           # key of INPUTS
+    controller: str      # law name
+    rep: int             # repetition index; the noise seed
+    n: int = 0           # lambda = 1/(n beta) override for the lambda study (0: the design's)
+
+    @property
+    def run_id(self) -> str:
+        n = f"_n{self.n}" if self.n else ""
+        return f"{self.experiment}__{self.condition}__{self.input}__{self.controller}{n}__rep{self.rep}"
+
+
+def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo: dict,
+                    period_s: float = 400e-6, settle_s: float = 0.0) -> dict[str, np.ndarray]:
+    """One closed-loop run. Returns the trace (SI arrays t, xr, x, e, i, u_p1, u_p2,
+    integral, flags) from the instant the input starts (t = 0)."""
+    inp = INPUTS[spec.input]
+    params = stage.with_condition(spec.condition)
+    if spec.n:
+        design = dataclasses.replace(design, n=spec.n, lambda_s=1.0 / (spec.n * design.beta_1_per_s))
+    axis = make_axis("sim", {}, params=params, seed=1000 + spec.rep)
+    axis.configure(period_s)
+    law = make_law(spec.controller, design=design, pddo=pddo, period_s=period_s,
+                   current_limit_a=params.current_limit_a)
+    n_settle = int(round(settle_s / period_s))
+    n_run = int(round(inp.record_s / period_s))
+    rec = Recorder(n_settle + n_run + 1)
+    ref = Reference(0.0)
+    sup = Supervisor(axis, Limits())
+    loop = ControlLoop(axis, law, ref, sup, rec, period_s)
+    loop.enable()
+    t0 = n_settle * period_s
+    x0 = params.initial_position_m
+    if inp.kind == "step":
+        ref.set(Step(x0, x0 + inp.height_m, t0))
+    else:
+        ref.set(Sine(x0, inp.amplitude_m, inp.frequency_hz, t0))
+    try:
+        run_virtual(loop, n_settle + n_run + 1)
+    finally:
+        axis.close()
+    tr = rec.trace()
+    keep = tr["t"] >= t0 - 1e-12
+    out = {k: v[keep] for k, v in tr.items()}
+    out["t"] = out["t"] - t0
+    return out
+
+
+def run_metrics(spec: RunSpec, trace: dict[str, np.ndarray], x0_m: float = 0.0) -> dict[str, float]:
+    inp = INPUTS[spec.input]
+    if inp.kind == "step":
+        return step_metrics(trace["t"], trace["xr"], trace["x"], 0.0, x0_m, x0_m + inp.height_m)
+    return sine_metrics(trace["t"], trace["xr"], trace["x"], inp.frequency_hz, 0.0)
