@@ -2,9 +2,11 @@
 
 Any fault disables the amplifier with zero current in the same tick and latches; only
 `reset()` (outside the tick) clears it, and only when the cause is gone. Checks: HAL
-sensor/actuator faults, soft travel limits, current clamp, following error.
-Tick-safe: `check()` compares floats and, at most once per fault, calls axis.set_fault
-and axis.disable().
+sensor/actuator faults, soft travel limits, current clamp and saturation, following
+error, deadline overruns (more than N in a window, fed by the real-time runner through
+`note_overrun`), and the operator's `estop()`.
+Tick-safe: `check()` and `note_overrun()` compare floats and, at most once per fault,
+call axis.disable() and axis.set_fault() with constant detail strings.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from hal.config import rng
-from hal.errors import FAULT_CURRENT, FAULT_FOLLOWING, FAULT_NONE, FAULT_TRAVEL
+from hal.errors import (FAULT_CURRENT, FAULT_ESTOP, FAULT_FOLLOWING, FAULT_INTERNAL, FAULT_NONE, FAULT_OVERRUN,
+                        FAULT_TRAVEL)
 from hal.interfaces import ACTIVE, Axis
 
 
@@ -25,43 +28,84 @@ class Limits:
     following_error_m: float = field(default=5e-3, metadata=rng(0.0, 1.0, "|xr - x| beyond this is a fault"))
 
 
+# constant detail strings: set_fault in the tick must not build strings
+_D_TRAVEL = "soft travel limit"
+_D_FOLLOWING = "following error limit"
+_D_CURRENT = "current limit exceeded"
+_D_OVERRUN = "too many deadline overruns"
+_D_ESTOP = "emergency stop"
+
+
 class Supervisor:
-    def __init__(self, axis: Axis, limits: Limits) -> None:
+    def __init__(self, axis: Axis, limits: Limits, overrun_fault_count: int = 20,
+                 overrun_window_s: float = 1.0) -> None:
         self.axis = axis
         self.limits = limits
         self.fault_code = FAULT_NONE
         self.fault_detail = ""
         self._sat_ticks = 0
+        self.x_m = 0.0               # last position seen by check() (for reset's cause test)
+        # overrun window: times of the last N+1 overruns in a preallocated ring
+        self.overrun_fault_count = int(overrun_fault_count)
+        self.overrun_window_s = float(overrun_window_s)
+        self._ovr_times = [-1e300] * (self.overrun_fault_count + 1)
+        self._ovr_j = 0
+        self.overruns = 0            # overruns noted in total
 
     def trip(self, code: int, detail: str) -> None:
-        """Latch a fault and make the axis safe (tick-safe)."""
+        """Latch a fault and make the axis safe (tick-safe): current zero, output off."""
         if self.fault_code == FAULT_NONE:
             self.fault_code = code
             self.fault_detail = detail
         self.axis.disable()
         self.axis.set_fault(code, detail)
 
+    def estop(self) -> None:
+        """Operator emergency stop: disable at once and latch FAULT_ESTOP."""
+        self.trip(FAULT_ESTOP, _D_ESTOP)
+
+    def internal(self, detail: str = "exception in the tick") -> None:
+        self.trip(FAULT_INTERNAL, detail)
+
+    def note_overrun(self, t_s: float) -> None:
+        """An overrun happened at loop time t_s (tick-safe). More than
+        overrun_fault_count of them within overrun_window_s trips FAULT_OVERRUN."""
+        self.overruns += 1
+        times = self._ovr_times
+        j = self._ovr_j
+        times[j] = t_s
+        j += 1
+        if j == len(times):
+            j = 0
+        self._ovr_j = j
+        # times[j] is now the oldest of the last N+1 overruns
+        if t_s - times[j] <= self.overrun_window_s:
+            self.trip(FAULT_OVERRUN, _D_OVERRUN)
+
     def check(self, xr_m: float, x_m: float, current_a: float) -> float:
         """Return the current to write (0.0 when not active or faulted)."""
+        self.x_m = x_m
         axis = self.axis
         if axis.fault_code != FAULT_NONE:
             if self.fault_code == FAULT_NONE:
                 self.trip(axis.fault_code, axis.fault_detail)
+            elif axis.state == ACTIVE:
+                axis.disable()
             return 0.0
         if self.fault_code != FAULT_NONE or axis.state != ACTIVE:
             return 0.0
         lim = self.limits
         if x_m > lim.soft_travel_m or x_m < -lim.soft_travel_m:
-            self.trip(FAULT_TRAVEL, "soft travel limit")
+            self.trip(FAULT_TRAVEL, _D_TRAVEL)
             return 0.0
         e = xr_m - x_m
         if e > lim.following_error_m or e < -lim.following_error_m:
-            self.trip(FAULT_FOLLOWING, "following error limit")
+            self.trip(FAULT_FOLLOWING, _D_FOLLOWING)
             return 0.0
         if current_a > lim.current_fault_a or current_a < -lim.current_fault_a:
             self._sat_ticks += 1
             if self._sat_ticks >= lim.current_fault_ticks:
-                self.trip(FAULT_CURRENT, "current limit exceeded")
+                self.trip(FAULT_CURRENT, _D_CURRENT)
                 return 0.0
         else:
             self._sat_ticks = 0
@@ -70,13 +114,29 @@ class Supervisor:
             return c
         if current_a < -c:
             return -c
+        if current_a != current_a:  # NaN from a law is never written
+            self.trip(FAULT_INTERNAL, "law returned NaN")
+            return 0.0
         return current_a
 
+    def cause_persists(self) -> str:
+        """Why reset() would refuse now ("" if it would not). Not tick-safe."""
+        if self.fault_code == FAULT_TRAVEL:
+            s = self.limits.soft_travel_m
+            if self.x_m > s or self.x_m < -s:
+                return f"position {self.x_m:.6g} m is still outside the soft travel limit +-{s} m"
+        return ""
+
     def reset(self) -> bool:
-        """Clear the latch if the axis can be reset (its cause is gone)."""
+        """Clear the latch if its cause is gone (the axis can be reset and the stage is
+        back inside the soft travel range). Not tick-safe."""
+        if self.cause_persists():
+            return False
         if not self.axis.reset():
             return False
         self.fault_code = FAULT_NONE
         self.fault_detail = ""
         self._sat_ticks = 0
+        for n in range(len(self._ovr_times)):
+            self._ovr_times[n] = -1e300
         return True

@@ -1,0 +1,147 @@
+"""The one typed loader for the deployment TOML files (config/sim.toml,
+config/emulated.toml, config/stage-pc.toml): loop period, backend, controller,
+real-time settings, supervisor limits, command ranges, ZeroMQ endpoints, telemetry
+batch size and logging. Built on hal.config: an unknown key, a wrong type or an
+out-of-range value fails at start-up naming the file and the key.
+
+Relative paths in a deployment file (design, controllers, hw_file) are resolved
+against the directory of that file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from hal import config as cfg
+from hal.config import rng
+from hal.errors import ConfigError
+from sim_backend.params import StageParams
+
+from controller.supervisor import Limits
+
+LAW_CHOICES = ("ar-cm", "cm", "pddo-a", "pddo-b")
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    backend: Literal["sim", "hw"] = "sim"
+    period_s: float = field(default=400e-6, metadata=rng(50e-6, 0.1, "loop period T"))
+    controller: Literal["ar-cm", "cm", "pddo-a", "pddo-b"] = "ar-cm"
+    #: NCTF design file; if it does not exist the paper's design is used (logged)
+    design: str = "design/sim-default.toml"
+    #: PDDO parameters (controllers.toml); if it does not exist PDDO laws are unavailable
+    controllers: str = "controllers.toml"
+    #: the hw backend's [hw] table lives in this file (backend = "hw" only)
+    hw_file: str = ""
+    seed: int = field(default=0, metadata=rng(0, 2**31 - 1, "sim backend noise seed"))
+    #: controller switch while active needs the reference at rest and |e| below this
+    switch_error_m: float = field(default=1e-6, metadata=rng(0.0, 1e-3))
+
+
+@dataclass(frozen=True)
+class RtSection:
+    fifo_priority: int = field(default=80, metadata=rng(0, 99, "SCHED_FIFO priority; 0: do not ask"))
+    cpu: int = field(default=-1, metadata=rng(-1, 1023, "pin to this CPU; -1: do not pin"))
+    mlockall: bool = True
+    gc_freeze: bool = True
+    spin_s: float = field(default=100e-6, metadata=rng(0.0, 0.1, "spin (busy-wait) the last part before a deadline"))
+    overrun_fault_count: int = field(default=20, metadata=rng(1, 10**6, "more than this many overruns ..."))
+    overrun_window_s: float = field(default=1.0, metadata=rng(1e-3, 3600.0, "... within this window is a fault"))
+    overrun_summary_s: float = field(default=1.0, metadata=rng(0.1, 3600.0, "overrun summaries at most this often"))
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """Ranges of command arguments (out_of_range outside them)."""
+    v_max_m_per_s: float = field(default=0.1, metadata=rng(1e-6, 10.0, "largest move v_max"))
+    a_max_m_per_s2: float = field(default=5.0, metadata=rng(1e-6, 1e3, "largest move a_max"))
+    j_max_m_per_s3: float = field(default=1e4, metadata=rng(1e-6, 1e9, "largest move j_max"))
+    sine_amplitude_m: float = field(default=10e-3, metadata=rng(0.0, 22e-3, "largest sine amplitude"))
+    sine_frequency_hz: float = field(default=50.0, metadata=rng(1e-3, 1250.0, "largest sine frequency"))
+    sine_cycles_max: float = field(default=1e6, metadata=rng(1.0, 1e9))
+    trajectory_points_max: int = field(default=100_000, metadata=rng(2, 10**7))
+    trajectory_dt_max_s: float = field(default=1.0, metadata=rng(1e-6, 3600.0))
+
+
+@dataclass(frozen=True)
+class ZmqSection:
+    command: str = "tcp://127.0.0.1:5555"
+    telemetry: str = "tcp://127.0.0.1:5556"
+    batch_ticks: int = field(default=25, metadata=rng(1, 10000, "ticks per telemetry batch"))
+    telemetry_hwm: int = field(default=200, metadata=rng(1, 10**6, "send high-water mark, messages"))
+    status_hz: float = field(default=5.0, metadata=rng(0.1, 100.0, "sta messages per second"))
+    max_request_bytes: int = field(default=1 << 20, metadata=rng(64, 1 << 28))
+    commands_per_tick: int = field(default=4, metadata=rng(1, 100, "requests handled per tick at most"))
+    ring_batches: int = field(default=400, metadata=rng(2, 10**6, "recorder ring, in batches"))
+
+
+@dataclass(frozen=True)
+class LogSection:
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    file: str = ""  # "" = stderr
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    loop: LoopSection = field(default_factory=LoopSection)
+    rt: RtSection = field(default_factory=RtSection)
+    limits: Limits = field(default_factory=Limits)
+    commands: CommandLimits = field(default_factory=CommandLimits)
+    zmq: ZmqSection = field(default_factory=ZmqSection)
+    log: LogSection = field(default_factory=LogSection)
+    stage: StageParams = field(default_factory=StageParams)
+    #: the raw [stage] table (what the sim backend factory takes)
+    stage_table: dict[str, Any] = field(default_factory=dict)
+    #: the hw backend's [hw] table, read from loop.hw_file
+    hw_table: dict[str, Any] = field(default_factory=dict)
+    #: directory the relative paths are resolved against
+    base_dir: str = "."
+    path: str = "<config>"
+
+    def resolve(self, rel: str) -> Path:
+        p = Path(rel)
+        return p if p.is_absolute() else Path(self.base_dir) / p
+
+
+_SECTIONS = {"loop": LoopSection, "rt": RtSection, "limits": Limits, "commands": CommandLimits,
+             "zmq": ZmqSection, "log": LogSection, "stage": StageParams}
+
+
+def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = ".") -> DeployConfig:
+    unknown = sorted(set(data) - set(_SECTIONS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown section [{unknown[0]}]; known sections: {', '.join(_SECTIONS)}")
+    parts: dict[str, Any] = {}
+    for name, cls in _SECTIONS.items():
+        parts[name] = cfg.from_mapping(cls, data.get(name, {}), f"{where} [{name}]")
+    out = DeployConfig(**parts, stage_table=dict(data.get("stage", {})), base_dir=base_dir, path=where)
+    lim = out.limits
+    if lim.current_clamp_a > out.stage.current_limit_a:
+        raise ConfigError(f"{where} [limits]: key 'current_clamp_a' = {lim.current_clamp_a} exceeds "
+                          f"[stage] current_limit_a = {out.stage.current_limit_a}")
+    if lim.soft_travel_m >= out.stage.travel_limit_m:
+        raise ConfigError(f"{where} [limits]: key 'soft_travel_m' = {lim.soft_travel_m} must lie inside "
+                          f"the travel range +-{out.stage.travel_limit_m}")
+    if out.rt.spin_s >= out.loop.period_s:
+        raise ConfigError(f"{where} [rt]: key 'spin_s' = {out.rt.spin_s} must be below [loop] period_s")
+    if out.loop.backend == "hw":
+        if not out.loop.hw_file:
+            raise ConfigError(f"{where} [loop]: key 'hw_file' is required with backend = \"hw\"")
+        hw_path = out.resolve(out.loop.hw_file)
+        hw = cfg.read_toml(hw_path)
+        if set(hw) != {"hw"}:
+            raise ConfigError(f"{hw_path}: must hold exactly one [hw] table, has {sorted(hw)}")
+        out = _replace(out, hw_table=dict(hw["hw"]))
+    return out
+
+
+def _replace(obj: DeployConfig, **kw: Any) -> DeployConfig:
+    import dataclasses
+    return dataclasses.replace(obj, **kw)
+
+
+def load(path: str | Path) -> DeployConfig:
+    path = Path(path)
+    return from_mapping(cfg.read_toml(path), str(path), str(path.parent))
