@@ -74,7 +74,8 @@ def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo:
     n_run = int(round(inp.record_s / period_s))
     rec = Recorder(n_settle + n_run + 1)
     ref = Reference(0.0)
-    sup = Supervisor(axis, Limits())
+    # a step input is a following error by design: the limit only guards against runaway here
+    sup = Supervisor(axis, Limits(following_error_m=15e-3))
     loop = ControlLoop(axis, law, ref, sup, rec, period_s)
     loop.enable()
     t0 = n_settle * period_s
