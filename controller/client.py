@@ -1,0 +1,239 @@
+"""Python client of the controller service (docs/protocol.md): commands over a DEALER
+socket to the service's ROUTER, telemetry from its PUB (XPUB) socket decoded into
+numpy arrays with gap detection. Not for the real-time process itself.
+
+    with Client("tcp://127.0.0.1:5555", "tcp://127.0.0.1:5556") as c:
+        c.enable(); c.step(1e-3)
+        for b in c.subscribe(): print(b.k0, b.x[-1], b.gap)
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+import zmq
+
+from controller import protocol as P
+from hal.errors import NctfError
+
+
+class ServiceError(NctfError):
+    """The service refused a request: `code` is one of protocol.ERROR_CODES."""
+
+    def __init__(self, code: str, message: str, reply: dict[str, Any] | None = None) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+        self.reply = reply or {}
+
+
+class ServiceTimeout(NctfError):
+    pass
+
+
+@dataclass
+class Batch:
+    """One decoded tlm message. Arrays (numpy, length n): k, t, xr, x, e, i, u_p1,
+    u_p2, integral, late, compute, flags. `gap`: tlm messages lost just before this
+    one (seq jump - 1)."""
+    seq: int
+    k0: int
+    n: int
+    dt: float
+    gap: int
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            return self.__dict__["arrays"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
+@dataclass
+class Message:
+    """One decoded evt or sta message (a map), with its gap count."""
+    topic: str
+    seq: int
+    gap: int
+    data: dict[str, Any]
+
+
+class Client:
+    def __init__(self, command: str = "tcp://127.0.0.1:5555", telemetry: str = "tcp://127.0.0.1:5556",
+                 timeout_s: float = 2.0, ctx: zmq.Context | None = None) -> None:
+        self.command_endpoint = command
+        self.telemetry_endpoint = telemetry
+        self.timeout_s = float(timeout_s)
+        self._own_ctx = ctx is None
+        self.ctx = ctx or zmq.Context()
+        self._ids = itertools.count(1)
+        self.sock: zmq.Socket | None = None
+        self.sub: zmq.Socket | None = None
+        self._pending: list[bytes] | None = None
+        self._last_seq: dict[str, int] = {}
+        self.connect()
+
+    # -- connection ----------------------------------------------------------------------
+    def connect(self) -> None:
+        if self.sock is None:
+            s = self.ctx.socket(zmq.DEALER)
+            s.setsockopt(zmq.LINGER, 0)
+            s.connect(self.command_endpoint)
+            self.sock = s
+
+    def close(self) -> None:
+        for s in (self.sock, self.sub):
+            if s is not None:
+                s.close(0)
+        self.sock = self.sub = None
+        if self._own_ctx:
+            self.ctx.term()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- requests ---------------------------------------------------------------------------
+    def request(self, cmd: str, **args: Any) -> dict[str, Any]:
+        """Send one command, wait for its reply; the result map, or ServiceError."""
+        reply = self.request_raw(P.pack({"cmd": cmd, "id": (rid := next(self._ids)), **args}), rid)
+        if not reply.get("ok"):
+            err = reply.get("error", {})
+            raise ServiceError(err.get("code", "?"), err.get("message", ""), reply)
+        return reply.get("result", {})
+
+    def request_raw(self, payload: bytes, rid: Any = None) -> dict[str, Any]:
+        """Send raw bytes as a request; return the reply map (tests of bad input)."""
+        assert self.sock is not None
+        self.sock.send(payload)
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
+                # the DEALER may hold a late reply: reconnect so it cannot be mistaken later
+                self.sock.close(0)
+                self.sock = None
+                self.connect()
+                raise ServiceTimeout(f"no reply from {self.command_endpoint} within {self.timeout_s} s")
+            reply = P.unpack(self.sock.recv())
+            if rid is None or reply.get("id") == rid:
+                return reply
+
+    def ping(self) -> dict[str, Any]:
+        return self.request("ping")
+
+    def status(self) -> dict[str, Any]:
+        return self.request("status")
+
+    def enable(self) -> dict[str, Any]:
+        return self.request("enable")
+
+    def disable(self) -> dict[str, Any]:
+        return self.request("disable")
+
+    def estop(self) -> dict[str, Any]:
+        return self.request("estop")
+
+    def reset(self) -> dict[str, Any]:
+        return self.request("reset")
+
+    def hold(self) -> dict[str, Any]:
+        return self.request("hold")
+
+    def step(self, target_m: float) -> dict[str, Any]:
+        return self.request("step", target=float(target_m))
+
+    def move_to(self, target_m: float, v_max_m_per_s: float, a_max_m_per_s2: float,
+                j_max_m_per_s3: float | None = None) -> dict[str, Any]:
+        args = {"target": float(target_m), "v_max": float(v_max_m_per_s), "a_max": float(a_max_m_per_s2)}
+        if j_max_m_per_s3 is not None:
+            args["j_max"] = float(j_max_m_per_s3)
+        return self.request("move", **args)
+
+    def sine(self, amplitude_m: float, frequency_hz: float, cycles: float | None = None,
+             offset_m: float | None = None) -> dict[str, Any]:
+        args: dict[str, Any] = {"amplitude": float(amplitude_m), "frequency": float(frequency_hz)}
+        if cycles is not None:
+            args["cycles"] = float(cycles)
+        if offset_m is not None:
+            args["offset"] = float(offset_m)
+        return self.request("sine", **args)
+
+    def trajectory(self, points_m: list[float] | np.ndarray, dt_s: float) -> dict[str, Any]:
+        return self.request("trajectory", dt=float(dt_s), points=[float(p) for p in points_m])
+
+    def controller(self, name: str) -> dict[str, Any]:
+        return self.request("controller", name=name)
+
+    # -- telemetry ----------------------------------------------------------------------------
+    def open_subscription(self, topics: tuple[str, ...] = ("tlm",), rcvhwm: int = 10000) -> None:
+        """Connect the SUB socket now (so that nothing sent after this is missed once the
+        subscription has propagated; see wait_subscribed)."""
+        if self.sub is None:
+            s = self.ctx.socket(zmq.SUB)
+            s.setsockopt(zmq.LINGER, 0)
+            s.setsockopt(zmq.RCVHWM, rcvhwm)
+            for t in topics:
+                s.setsockopt(zmq.SUBSCRIBE, t.encode())
+            s.connect(self.telemetry_endpoint)
+            self.sub = s
+            self._last_seq = {}
+
+    def wait_subscribed(self, timeout_s: float = 5.0) -> bool:
+        """Block until the first message of a subscribed topic arrives (then the
+        subscription is live); it is kept for the next `subscribe()`."""
+        self.open_subscription()
+        assert self.sub is not None
+        if self.sub.poll(int(timeout_s * 1000)):
+            self._pending = self.sub.recv_multipart()
+            return True
+        return False
+
+    def subscribe(self, topics: tuple[str, ...] = ("tlm",), timeout_s: float | None = None) -> Iterator[Batch | Message]:
+        """Yield decoded messages: Batch for tlm, Message for evt/sta. Stops after
+        `timeout_s` without any message (None: never)."""
+        self.open_subscription(topics)
+        assert self.sub is not None
+        sub = self.sub
+        while True:
+            frames = getattr(self, "_pending", None)
+            self._pending = None
+            if frames is None:
+                if not sub.poll(None if timeout_s is None else int(timeout_s * 1000)):
+                    return
+                frames = sub.recv_multipart()
+            yield self._decode(frames)
+
+    def _decode(self, frames: list[bytes]) -> Batch | Message:
+        topic = frames[0].decode()
+        if topic == "tlm":
+            m = P.decode_tlm(frames[1])
+            seq = int(m["seq"])
+            gap = self._gap(topic, seq)
+            arrays = {k: v for k, v in m.items() if isinstance(v, np.ndarray)}
+            return Batch(seq=seq, k0=int(m["k0"]), n=int(m["n"]), dt=float(m["dt"]), gap=gap, arrays=arrays)
+        data = P.unpack(frames[1])
+        seq = int(data.get("seq", -1))
+        return Message(topic=topic, seq=seq, gap=self._gap(topic, seq), data=data)
+
+    def _gap(self, topic: str, seq: int) -> int:
+        last = self._last_seq.get(topic)
+        self._last_seq[topic] = seq
+        if last is None:
+            return 0
+        return max(0, seq - last - 1)
+
+
+def concat(batches: list[Batch]) -> dict[str, np.ndarray]:
+    """Join batches into one trace (arrays in tick order)."""
+    if not batches:
+        return {}
+    names = batches[0].arrays.keys()
+    return {n: np.concatenate([b.arrays[n] for b in batches]) for n in names}
