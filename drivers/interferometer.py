@@ -64,6 +64,7 @@ class Interferometer:
         self._fd = -1
         self._parser = FrameParser()
         self._inq = array.array("i", [0])
+        self._iov = [self._parser.tail()]
         self._rl: list[int] = []
         self._none: tuple = ()
         self._timeout_s = cfg.frame_timeout_s
@@ -215,7 +216,8 @@ class Interferometer:
             # late answers to earlier timed-out triggers are already waiting: take them first
             fcntl.ioctl(fd, termios.FIONREAD, self._inq, True)
             if self._inq[0] > 0:
-                p.commit(os.readv(fd, (p.tail(),)))
+                self._iov[0] = p.tail()
+                p.commit(os.readv(fd, self._iov))
             os.write(fd, REQ_POSITION)
             self._owed += 1
             while True:
@@ -261,7 +263,8 @@ class Interferometer:
                     break
                 r, _, _ = select.select(self._rl, self._none, self._none, remaining)
                 if r:
-                    p.commit(os.readv(fd, (p.tail(),)))
+                    self._iov[0] = p.tail()
+                    p.commit(os.readv(fd, self._iov))
         except OSError:
             self.detail = D_IO
             self.bad_frames += 1
@@ -269,6 +272,7 @@ class Interferometer:
         if not answer:
             # in sync again if anything came; otherwise the last trigger may still answer late
             self._owed = 0 if seen else 1
+            self._expected = -1     # the lost frame's seq is unknown: accept the next one
             if err == _NO_ERR:
                 err = _E_TIMEOUT
         if err == _NO_ERR:
