@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             resp = control.step_response(all_loops[(name, ms)].closed_loop, T=tt)
             y = np.squeeze(resp.outputs)
             ax.plot(tt, np.clip(y, -1.0, 3.0), label=name)
-        ax.set_title(f"linear step responses, mass x{ms:g}")
+        ax.set_title(f"linear step responses, mass x{ms:g} (clipped to [-1, 3])")
         ax.set_xlabel("t [s]")
         ax.grid(True, alpha=0.3)
         ax.legend()
