@@ -23,8 +23,8 @@ class StageParams:
     coulomb_n: float = field(default=0.35, metadata=rng(0.0, 100.0, "Coulomb friction Fc (Ffmax)"))
     static_n: float = field(default=0.42, metadata=rng(0.0, 100.0, "static (break-away) friction Fs >= Fc"))
     stribeck_velocity_m_per_s: float = field(default=1.0e-3, metadata=rng(1e-9, 1.0, "Stribeck velocity vs"))
-    bristle_stiffness_n_per_m: float = field(default=1.0e6, metadata=rng(1.0, 1e10, "LuGre sigma0"))
-    bristle_damping_n_s_per_m: float = field(default=1.0e3, metadata=rng(0.0, 1e7, "LuGre sigma1"))
+    bristle_stiffness_n_per_m: float = field(default=1.0e5, metadata=rng(1.0, 1e10, "LuGre sigma0"))
+    bristle_damping_n_s_per_m: float = field(default=300.0, metadata=rng(0.0, 1e7, "LuGre sigma1"))
     # -- amplifier --------------------------------------------------------------------
     current_limit_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "amplifier current limit"))
     voltage_limit_v: float = field(default=40.0, metadata=rng(0.0, 1000.0, "amplifier voltage limit"))

@@ -17,8 +17,15 @@ T = 400e-6
 CONDITIONS = ["default", "mass_x2", "friction_x4"]
 
 
+# The analytic checks use a stiff, well-damped contact (sigma0 = 1e6 N/m, sigma1 = 1e3
+# N s/m) so that the pre-sliding transient is short against the rigid-body solutions;
+# the calibrated default contact is softer (docs/emulated-stage.md) and is checked by
+# the sanity-figure test and by the closed-loop tests.
+STIFF = StageParams(bristle_stiffness_n_per_m=1.0e6, bristle_damping_n_s_per_m=1.0e3)
+
+
 def stage_for(condition: str = "default", **overrides) -> FrictionStage:
-    p = dataclasses.replace(StageParams().with_condition(condition), **overrides)
+    p = dataclasses.replace(STIFF.with_condition(condition), **overrides)
     return FrictionStage(p, T)
 
 
