@@ -42,3 +42,13 @@ def _default(obj: Any) -> Any:
 
 def get(name: str = "nctf") -> Any:
     return structlog.get_logger(name)
+
+
+def logger_to(stream: IO[str], level: str = "info") -> Any:
+    """A JSON-lines logger bound to its own stream (tests; several services in one process)."""
+    return structlog.wrap_logger(
+        structlog.WriteLogger(stream),
+        processors=[structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True),
+                    structlog.processors.format_exc_info, structlog.processors.JSONRenderer(default=_default)],
+        wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
+    )
