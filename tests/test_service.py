@@ -16,7 +16,10 @@ from controller.recorder import FLAG_ACTIVE, FLAG_FAULT
 from hal.errors import FAULT_INTERNAL
 from hal.interfaces import ACTIVE, FAULT
 
-from service_fixtures import Harness
+try:
+    from tests.service_fixtures import Harness
+except ImportError:  # tests/ not a package
+    from service_fixtures import Harness
 
 
 def active_pair():

@@ -1,0 +1,163 @@
+"""A fault test for each supervisor limit (travel, current, following error, overruns,
+sensor fault, estop) on the in-process service: the amplifier is disabled with zero
+current in the tick that detects the fault, stays disabled until `reset`, and the
+cause is in status and in the log."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller import protocol as P
+from controller.recorder import FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN
+from controller.rt import VirtualClock
+from hal.errors import FAULT_BEAM, FAULT_NAMES, FAULT_SENSOR
+from hal.interfaces import ACTIVE
+
+try:
+    from tests.service_fixtures import Harness
+except ImportError:  # tests/ not a package
+    from service_fixtures import Harness
+
+
+def tick_until_fault(h, max_ticks=5000):
+    """Tick one at a time; at the first fault tick check the same-tick disable."""
+    svc = h.svc
+    for _ in range(max_ticks):
+        svc.run_ticks(1)
+        if svc.supervisor.fault_code:
+            # the very tick that saw the fault: output off, zero current on the coil
+            assert svc.axis.state != ACTIVE
+            assert svc.axis.stage.applied_current_a == 0.0 and svc.axis._pending_a == 0.0
+            tr = h.trace()
+            assert tr["i"][-1] == 0.0 and tr["flags"][-1] & FLAG_FAULT and not tr["flags"][-1] & FLAG_ACTIVE
+            return tr
+    raise AssertionError("no fault")
+
+
+def stays_latched_until_reset(h, fault, fix=None):
+    svc = h.svc
+    st = h.cmd("status")["result"]
+    assert st["state"] == "fault" and st["fault"] == fault and st["fault_detail"]
+    assert any(e["event"] == "fault" and e["fault"] == fault for e in h.log_events())
+    h.ticks(200)
+    tr = h.trace()
+    assert np.all(tr["i"][-200:] == 0.0) and np.all(tr["flags"][-200:] & FLAG_FAULT)
+    assert svc.axis.stage.applied_current_a == 0.0
+    assert h.cmd("enable")["error"]["code"] == P.WRONG_STATE
+    assert h.cmd("step", target=0.0)["error"]["code"] == P.WRONG_STATE
+    if fix is not None:
+        assert h.cmd("reset")["error"]["code"] == P.WRONG_STATE   # cause still there
+        fix()
+    assert h.cmd("reset")["ok"]
+    assert h.svc.state == "inactive"
+    assert h.cmd("enable")["ok"]
+    h.ticks(20)
+    assert h.svc.state == "active" and h.trace()["flags"][-1] & FLAG_ACTIVE
+
+
+def started(**sections):
+    h = Harness(**sections)
+    h.ticks(10)
+    assert h.cmd("enable")["ok"]
+    return h
+
+
+def test_following_error_fault():
+    h = started(limits={"following_error_m": 0.1e-3})
+    h.ticks(10)
+    assert h.cmd("step", target=0.5e-3)["ok"]
+    tr = tick_until_fault(h)
+    assert tr["xr"][-1] == 0.5e-3 and tr["flags"][-2] & FLAG_ACTIVE   # tripped on the step's first tick
+    stays_latched_until_reset(h, "following_error")
+
+
+def test_current_fault_and_clamp():
+    h = started(limits={"current_clamp_a": 2.0, "current_fault_a": 1.5, "current_fault_ticks": 20})
+    h.cmd("step", target=1e-3)
+    tr = tick_until_fault(h)
+    i = tr["i"]
+    assert np.max(np.abs(i)) <= 2.0 and np.max(np.abs(i)) == 2.0    # clamped at 2 A, not the 6 A amplifier
+    # tripped after exactly 20 consecutive ticks above 1.5 A (the 20th is the fault tick)
+    above = np.abs(i[:-1]) > 1.5
+    assert above[-19:].all() and not above[-20]
+    stays_latched_until_reset(h, "current")
+
+
+def test_clamp_without_fault():
+    h = started(limits={"current_clamp_a": 1.0, "current_fault_a": 6.0})
+    h.cmd("step", target=1e-3)
+    h.ticks(500)
+    i = h.trace()["i"]
+    assert np.max(np.abs(i)) == 1.0 and h.svc.state == "active"
+
+
+def test_travel_fault_and_reset_refused_outside():
+    h = started(limits={"soft_travel_m": 1e-3})
+    h.ticks(10)
+    stage = h.svc.axis.stage
+    stage.position_m = 1.2e-3          # the table is pushed beyond the soft limit
+    tr = tick_until_fault(h)
+    assert tr["x"][-1] > 1e-3
+
+    def back_inside():
+        stage.position_m = 0.0
+        h.ticks(2)
+    stays_latched_until_reset(h, "travel", fix=back_inside)
+
+
+def test_sensor_fault():
+    h = started()
+    h.cmd("step", target=0.1e-3)
+    h.ticks(100)
+    h.svc.axis.inject_fault(FAULT_BEAM, "beam lost")
+    tick_until_fault(h)
+    stays_latched_until_reset(h, FAULT_NAMES[FAULT_BEAM], fix=h.svc.axis.clear_injected_fault)
+
+
+def test_estop_disables_at_once():
+    h = started()
+    h.cmd("sine", amplitude=1e-3, frequency=2.0)
+    h.ticks(300)
+    assert h.svc.axis.stage.applied_current_a != 0.0
+    assert h.cmd("estop")["ok"]
+    # before the next tick: zero current on the coil, output off
+    assert h.svc.axis.stage.applied_current_a == 0.0 and h.svc.axis.state != ACTIVE
+    h.ticks(1)
+    assert h.trace()["i"][-1] == 0.0
+    stays_latched_until_reset(h, "estop")
+
+
+def test_overrun_fault_with_a_virtual_clock():
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"overrun_fault_count": 3, "overrun_window_s": 1.0})
+    h.ticks(10)
+    h.cmd("enable")
+    for w in (20, 30, 40):
+        clock.add_lateness(w, 1.0e-3)     # 2.5 periods late: two periods skipped each time
+    h.ticks(50)
+    st = h.cmd("status")["result"]
+    assert st["state"] == "active" and st["overruns"] == 3 and st["skipped_ticks"] == 6
+    tr = h.trace()
+    k = tr["k"]
+    assert np.all(np.diff(k) >= 1)
+    jumps = np.flatnonzero(np.diff(k) > 1) + 1
+    assert len(jumps) == 3 and np.all(np.diff(k)[jumps - 1] == 3)          # skipped 2, no burst
+    assert np.all(tr["flags"][jumps] & FLAG_OVERRUN)
+    assert np.allclose(tr["late"][jumps], 1.0e-3 - 2 * 400e-6)              # runs the latest due tick
+    clock.add_lateness(clock._waits + 5, 1.0e-3)                           # the 4th within 1 s
+    tr = tick_until_fault(h, 20)
+    assert tr["flags"][-1] & FLAG_OVERRUN
+    stays_latched_until_reset(h, "overrun")
+
+
+def test_overruns_spread_beyond_the_window_do_not_fault():
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"overrun_fault_count": 3, "overrun_window_s": 0.01})
+    h.ticks(10)
+    h.cmd("enable")
+    for w in range(20, 220, 40):          # 5 overruns, 16 ms apart, window 10 ms
+        clock.add_lateness(w, 0.5e-3)
+    h.ticks(250)
+    st = h.cmd("status")["result"]
+    assert st["overruns"] == 5 and st["state"] == "active"
