@@ -1,0 +1,105 @@
+"""The design procedure of section 3.2 on the emulated stage: the identified gain, the
+NCT against the analytic stopping curve, the delta-block, the derived gains, and the
+refusal of an experiment that would leave the travel range."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import pytest
+
+from controller import design_procedure as dp
+from controller.design_data import load_design
+from hal.errors import DesignError
+from sim_backend.params import StageParams
+from tools import design as design_tool
+
+P = StageParams()
+
+
+def run_tool(*argv: str):
+    p = argparse.ArgumentParser()
+    design_tool.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+@pytest.fixture(scope="module")
+def designed(tmp_path_factory):
+    args = run_tool("--out", str(tmp_path_factory.mktemp("d") / "d.toml"), "--figure", "")
+    design, info, plan, record = design_tool.run_design(args)
+    return design, info, plan, record
+
+
+def stopping_distance(v):
+    m, cn, fc = P.m_eff_kg, P.cn_eff_n_s_per_m, P.fc_eff_n
+    return (m / cn) * (v - (fc / cn) * math.log1p(cn * v / fc))
+
+
+def test_identified_plant_matches_table1(designed):
+    _, info, _, _ = designed
+    ident = info["identified"]
+    assert ident.gain_m_per_s2_per_a == pytest.approx(P.force_constant_n_per_a / P.mass_kg, rel=0.01)
+    assert ident.alpha_1_per_s == pytest.approx(P.viscous_n_s_per_m / P.mass_kg, rel=0.05)
+    assert ident.friction_m_per_s2 == pytest.approx(P.coulomb_n / P.mass_kg, rel=0.1)
+
+
+def test_nct_follows_the_measured_deceleration(designed):
+    design, info, _, _ = designed
+    e, h = np.array(design.nct_e_m), np.array(design.nct_de_m_per_s)
+    assert e[0] == 0 and h[0] == 0 and np.all(np.diff(e) > 0) and np.all(np.diff(h) >= 0)
+    # the line of slope beta near the origin, up to e_L
+    assert h[1] / e[1] == pytest.approx(design.beta_1_per_s, rel=1e-9)
+    assert 3e-6 < info["e_l_m"] < 15e-6
+    # beyond e_L the table is the open-loop stopping curve s(v) of eq. 1 with Coulomb friction
+    for v in (5e-3, 10e-3, 20e-3):   # (below ~2 mm/s the Stribeck rise of friction shows)
+        s = stopping_distance(v)
+        assert np.interp(s, e, h) == pytest.approx(v, rel=0.03)
+
+
+def test_delta_block_and_gains(designed):
+    design, _, _, _ = designed
+    dv, da = np.array(design.delta_de_m_per_s), np.array(design.delta_dde_m_per_s2)
+    assert da[1] / dv[1] == pytest.approx(design.beta_1_per_s)        # delta = beta near the origin
+    # beyond: the open-loop deceleration (cn v + Fc)/M along the NCT
+    for v, a in zip(dv[2:], da[2:]):
+        assert a == pytest.approx((P.viscous_n_s_per_m * v + P.coulomb_n) / P.mass_kg, rel=0.1)
+    k = design.gain_m_per_s2_per_a
+    assert design.td_s == pytest.approx(1 / (2 * design.beta_1_per_s))
+    assert design.lambda_s == pytest.approx(1 / (3 * design.beta_1_per_s))
+    assert design.kp_a_s_per_m == pytest.approx(2 * design.zeta * design.wn_rad_per_s / k)
+    assert design.ki_a_per_m == pytest.approx(design.wn_rad_per_s**2 / k)
+    # Table 2 in SI (control-law.md): Kp ~ 88.7 A s/m, Ki ~ 3590 A/m
+    assert design.kp_a_s_per_m == pytest.approx(88.7, rel=0.02)
+    assert design.ki_a_per_m == pytest.approx(3590, rel=0.02)
+
+
+def test_experiment_stays_in_range(designed):
+    _, _, plan, (t, x, i) = designed
+    assert np.max(np.abs(x)) < 20e-3
+    assert abs(x[-1] - plan.predicted_travel_m) < 0.05 * abs(plan.predicted_travel_m)
+    assert i[-1] == 0.0
+
+
+def test_refuses_experiment_beyond_travel():
+    with pytest.raises(DesignError, match="leaves the travel range"):
+        dp.plan_pulse(mass_kg=10.5, force_constant_n_per_a=6.12, viscous_n_s_per_m=9.3, coulomb_n=0.35,
+                      peak_speed_m_per_s=0.06, current_a=2.0)
+
+
+def test_tool_refuses_with_message(tmp_path, capsys):
+    out = tmp_path / "d.toml"
+    rc = design_tool.run(run_tool("--out", str(out), "--figure", "", "--peak-speed", "0.06"))
+    assert rc == 2
+    assert "refused" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_committed_design_is_reproducible(designed):
+    """config/design/sim-default.toml is what `nctf design` gives on the default stage."""
+    committed = load_design("config/design/sim-default.toml")
+    fresh, _, _, _ = designed
+    for name in ("kp_a_s_per_m", "ki_a_per_m", "gain_m_per_s2_per_a", "lambda_s", "td_s"):
+        assert getattr(committed, name) == pytest.approx(getattr(fresh, name), rel=1e-9), name
+    assert np.allclose(committed.nct_de_m_per_s, fresh.nct_de_m_per_s, rtol=1e-9)

@@ -1,0 +1,88 @@
+"""`nctf bench WHAT`: benchmarks with recorded figures (never timed tests).
+
+    laws     cost of one step() of each control law [us]
+    sim      closed-loop simulation speed [simulated s per wall s] and cost per tick
+    loop     the service loop's timing against an empty loop (tools/bench_loop.py)
+    drivers  the hw drivers' cost per tick over the emulator (tools/bench_drivers.py)
+
+Medians over repeats measured in one run; the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import platform
+import statistics
+import sys
+import time
+
+WHAT = ("laws", "sim", "loop", "drivers")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("what", choices=WHAT, help="which benchmark")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of that benchmark")
+
+
+def machine() -> str:
+    import os
+    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cpus, Python {platform.python_version()}"
+
+
+def bench_sim(seconds_simulated: float = 2.0, repeats: int = 5) -> dict[str, float]:
+    """AR-CM closed loop on the emulated stage (1 mm step) under the virtual clock."""
+    import dataclasses
+    from controller.design_data import load_design
+    from controller.experiments import INPUTS, RunSpec, run_closed_loop
+    from controller.laws.pddo import load_pddo_all
+    from sim_backend.params import StageParams
+    from pathlib import Path
+    design_path = Path("config/design/sim-default.toml")
+    if design_path.exists():
+        design = load_design(design_path)
+    else:
+        from controller.laws.registry import paper_design
+        design = paper_design()
+    pddo = load_pddo_all()
+    stage = StageParams(sensor_noise_m=1e-9)
+    results = {}
+    for ctrl in ("ar-cm", "cm", "pddo-a", "pddo-b"):
+        walls = []
+        for r in range(repeats):
+            spec = RunSpec("bench", "default", "step_1mm", ctrl, r)
+            t0 = time.perf_counter()
+            tr = run_closed_loop(spec, stage, design, pddo)
+            walls.append(time.perf_counter() - t0)
+        sim_s = float(tr["t"][-1] + 400e-6)
+        w = statistics.median(walls)
+        results[ctrl] = sim_s / w
+        results[ctrl + "_us_per_tick"] = w / len(tr["t"]) * 1e6
+    return results
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.what == "laws":
+        from tools import bench_laws
+        n = int(args.rest[0]) if args.rest else 20000
+        res = bench_laws.run(n)
+        print(f"# law step cost, median of repeats, {machine()}")
+        print("| law | us per step |\n|---|---|")
+        for name, us in res.items():
+            print(f"| {name} | {us:.2f} |")
+        return 0
+    if args.what == "sim":
+        res = bench_sim()
+        print(f"# closed-loop simulation speed (1 mm step, 1.8 s simulated, median of 5), {machine()}")
+        print("| law | simulated s per wall s | us per tick (plant + law + loop) |\n|---|---|---|")
+        for ctrl in ("ar-cm", "cm", "pddo-a", "pddo-b"):
+            print(f"| {ctrl} | {res[ctrl]:.1f} | {res[ctrl + '_us_per_tick']:.1f} |")
+        return 0
+    module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers"}[args.what])
+    sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
+    module.add_arguments(sub)
+    return int(module.run(sub.parse_args(args.rest)) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(run(argparse.Namespace(what=sys.argv[1], rest=sys.argv[2:])))
