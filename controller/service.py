@@ -283,6 +283,7 @@ class Service:
         elif cmd == "step":
             self._need_active(cmd)
             ref.set(Step(ref.last_m, a["target"], t_next))
+            result = {"t0": t_next, "k0": loop.k + 1}
         elif cmd == "move":
             self._need_active(cmd)
             seg = Move(ref.last_m, a["target"], a["v_max"], a["a_max"], t_next)

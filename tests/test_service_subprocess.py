@@ -1,0 +1,223 @@
+"""`nctf serve` as a subprocess on the emulated stage (sim backend, real-time clock):
+plain pyzmq + msgpack clients, the project's Client and CLI, and the shutdown paths
+(SIGTERM, SIGINT, a normal end) each leaving the amplifier disabled with zero current.
+No timing assertions: only generous timeouts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from controller.recorder import FLAG_ACTIVE, FLAG_OVERRUN
+
+ROOT = Path(__file__).resolve().parents[1]
+NCTF = [sys.executable, "-m", "tools.cli"]
+
+
+class Server:
+    def __init__(self, tmp_path: Path, *extra: str) -> None:
+        self.log = tmp_path / f"serve-{time.monotonic_ns()}.log"
+        self.proc = subprocess.Popen(
+            NCTF + ["serve", "--config", str(ROOT / "config" / "sim.toml"), "--command", "tcp://127.0.0.1:*",
+                    "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log), *extra],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            ev = self.find("listening")
+            if ev:
+                self.command, self.telemetry = ev["command"], ev["telemetry"]
+                return
+            if self.proc.poll() is not None:
+                raise AssertionError(f"serve exited {self.proc.returncode}: {self.proc.stderr.read().decode()}")
+            time.sleep(0.05)
+        raise AssertionError("serve did not start")
+
+    def events(self):
+        if not self.log.exists():
+            return []
+        return [json.loads(ln) for ln in self.log.read_text().splitlines() if ln.strip()]
+
+    def find(self, name):
+        evs = [e for e in self.events() if e.get("event") == name]
+        return evs[-1] if evs else None
+
+    def stop(self, sig=signal.SIGTERM, timeout=30) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        return self.proc.wait(timeout)
+
+
+def request(sock, **req):
+    sock.send(msgpack.packb(req))
+    assert sock.poll(10000), "no reply"
+    return msgpack.unpackb(sock.recv())
+
+
+def assert_safe_final_state(srv, code):
+    fin = srv.find("final_state")
+    assert fin is not None, srv.events()[-5:]
+    assert fin["axis_state"] in ("inactive", "fault") and fin["commanded_current_a"] == 0.0
+    assert fin["applied_current_a"] == 0.0   # the emulated coil carries no current
+    assert fin["exit_code"] == code
+    return fin
+
+
+def test_plain_zmq_step_settles_no_batch_lost_sigterm_disables(tmp_path):
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    try:
+        req = ctx.socket(zmq.REQ)
+        req.connect(srv.command)
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.RCVHWM, 100000)
+        for t in (b"tlm", b"evt"):
+            sub.setsockopt(zmq.SUBSCRIBE, t)
+        sub.connect(srv.telemetry)
+        assert sub.poll(10000), "no telemetry"          # subscription is live from here on
+        first = sub.recv_multipart()
+        assert request(req, cmd="status", id=1)["result"]["state"] == "inactive"
+        assert request(req, cmd="enable", id=2)["ok"]
+        rep = request(req, cmd="step", id=3, target=1e-3)
+        assert rep["ok"] and rep["id"] == 3
+        k_step = rep["result"]["k0"]
+        msgs = [first]
+        t_end = time.monotonic() + 3.5                  # give the step >= 3 s of loop time
+        while time.monotonic() < t_end:
+            if sub.poll(1000):
+                msgs.append(sub.recv_multipart())
+        assert request(req, cmd="status", id=4)["result"]["state"] == "active"
+        assert srv.stop(signal.SIGTERM) == 0
+        # the rest: the final (short) batch and the shutdown event
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end:
+            if not sub.poll(500):
+                continue
+            m = sub.recv_multipart()
+            msgs.append(m)
+            if m[0] == b"evt" and msgpack.unpackb(m[1])["kind"] == "shutdown":
+                break
+        else:
+            raise AssertionError("no shutdown event")
+    finally:
+        ctx.destroy(0)
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+    fin = assert_safe_final_state(srv, 0)
+    tlm = [msgpack.unpackb(m[1]) for m in msgs if m[0] == b"tlm"]
+    seqs = np.array([b["seq"] for b in tlm])
+    assert np.all(np.diff(seqs) == 1), "a telemetry batch was lost"
+    arr = {n: np.concatenate([np.frombuffer(b[n], b["dtypes"][n]) for b in tlm]) for n in ("k", "x", "flags", "t")}
+    for b in tlm:
+        assert b["v"] == 1 and np.frombuffer(b["k"], "<i8")[0] == b["k0"] and len(b["x"]) == 8 * b["n"]
+    k = arr["k"]
+    # every tick index once: strictly increasing; a gap only where an overrun skipped periods
+    d = np.diff(k)
+    assert np.all(d >= 1)
+    assert np.all(arr["flags"][1:][d > 1] & FLAG_OVERRUN)
+    assert k[-1] + 1 == fin["ticks_run"] + fin["skipped_ticks"]      # up to the very last tick run
+    assert len(np.unique(k)) == len(k)
+    # the stage settled within 100 nm of the target: the last 0.2 s before SIGTERM
+    active = (arr["flags"] & FLAG_ACTIVE) > 0
+    xa, ka = arr["x"][active], k[active]
+    assert ka[-1] - k_step >= 3.0 / 400e-6 * 0.95
+    tail = xa[ka >= ka[-1] - 500]
+    assert np.max(np.abs(tail - 1e-3)) < 100e-9, np.max(np.abs(tail - 1e-3))
+
+
+def test_sigint_leaves_it_disabled(tmp_path):
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    try:
+        s = ctx.socket(zmq.DEALER)                       # DEALER clients work too
+        s.connect(srv.command)
+        assert request(s, cmd="enable")["ok"]
+        assert request(s, cmd="sine", amplitude=1e-3, frequency=2.0)["ok"]
+        time.sleep(0.5)                                  # let it move (a real process: no virtual clock)
+        assert request(s, cmd="status")["result"]["i"] != 0.0
+    finally:
+        ctx.destroy(0)
+    assert srv.stop(signal.SIGINT) == 0
+    fin = assert_safe_final_state(srv, 0)
+    assert fin["reason"] == "SIGINT"
+
+
+def test_normal_end_leaves_it_disabled(tmp_path):
+    srv = Server(tmp_path, "--seconds", "1.5")
+    ctx = zmq.Context()
+    try:
+        s = ctx.socket(zmq.REQ)
+        s.connect(srv.command)
+        assert request(s, cmd="enable")["ok"]
+        assert request(s, cmd="step", target=0.5e-3)["ok"]
+    finally:
+        ctx.destroy(0)
+    assert srv.proc.wait(30) == 0
+    fin = assert_safe_final_state(srv, 0)
+    assert fin["reason"] == "normal"
+
+
+def test_client_cli_record_plot_and_bad_input_over_the_wire(tmp_path):
+    from controller.client import Client, ServiceError
+    srv = Server(tmp_path)
+    try:
+        with Client(srv.command, srv.telemetry, timeout_s=10) as c:
+            # bad input on the wire: replies with its code, the loop runs on, nothing moves
+            st0 = c.status()
+            for raw, code in ((b"\xc1\xc1", "bad_request"), (msgpack.packb({"cmd": "fly"}), "unknown_command"),
+                              (msgpack.packb({"cmd": "step", "target": float("nan")}), "bad_argument"),
+                              (msgpack.packb({"cmd": "step", "target": 1.0}), "out_of_range"),
+                              (msgpack.packb({"cmd": "step", "target": 1e-3}), "wrong_state")):
+                rep = c.request_raw(raw)
+                assert rep["ok"] is False and rep["error"]["code"] == code
+            st1 = c.status()
+            assert st1["tick"] > st0["tick"] and st1["state"] == "inactive" and st1["x"] == st0["x"]
+            with pytest.raises(ServiceError) as ei:
+                c.controller("pid")
+            assert ei.value.code == "bad_argument"
+            # the class: enable, move_to, sine, subscribe with gap detection
+            assert c.wait_subscribed()
+            c.enable()
+            res = c.move_to(0.2e-3, 5e-3, 0.1)
+            assert res["duration_s"] > 0
+            batches = []
+            for b in c.subscribe(timeout_s=5):
+                batches.append(b)
+                if len(batches) >= 60:
+                    break
+            assert sum(b.gap for b in batches) == 0
+            assert all(b.k[0] == b.k0 and len(b.x) == b.n for b in batches)
+            c.sine(0.1e-3, 1.0)
+            assert c.status()["trajectory"] == "sine"
+            c.hold()
+        # the command line
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        ep = ["--command-endpoint", srv.command, "--telemetry-endpoint", srv.telemetry]
+        out = subprocess.run(NCTF + ["client", *ep, "status"], capture_output=True, text=True, cwd=ROOT, env=env,
+                             timeout=60)
+        assert out.returncode == 0 and json.loads(out.stdout)["result"]["state"] == "active"
+        out = subprocess.run(NCTF + ["client", *ep, "step", "0.05"], capture_output=True, text=True, cwd=ROOT,
+                             env=env, timeout=60)
+        assert out.returncode == 1 and json.loads(out.stdout)["error"]["code"] == "out_of_range"
+        npz = tmp_path / "rec.npz"
+        out = subprocess.run(NCTF + ["record", *ep, "--seconds", "0.5", "--out", str(npz)], capture_output=True,
+                             text=True, cwd=ROOT, env=env, timeout=60)
+        assert out.returncode == 0, out.stderr
+        d = np.load(npz)
+        assert int(d["gaps"]) == 0 and len(d["k"]) >= 0.4 / 400e-6 and np.all(np.diff(d["k"]) >= 1)
+        assert set("k t xr x e i late flags".split()) <= set(d.files)
+        out = subprocess.run(NCTF + ["plot", str(npz)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+        assert out.returncode == 0 and npz.with_suffix(".png").stat().st_size > 10000
+    finally:
+        code = srv.stop()
+    assert code == 0
+    assert_safe_final_state(srv, 0)

@@ -1,0 +1,59 @@
+"""`nctf client status|enable|disable|step|move|sine|hold|estop|reset|controller|ping`:
+one command to a running service (controller.client), the reply printed as JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_endpoint_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--command-endpoint", default="tcp://127.0.0.1:5555", help="the service's ROUTER endpoint")
+    parser.add_argument("--telemetry-endpoint", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint")
+    parser.add_argument("--timeout", type=float, default=2.0, help="reply timeout [s]")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_endpoint_arguments(parser)
+    sub = parser.add_subparsers(dest="cmd", required=True, metavar="CMD")
+    for name in ("ping", "status", "enable", "disable", "hold", "estop", "reset"):
+        sub.add_parser(name)
+    p = sub.add_parser("step", help="reference jumps to TARGET [m]")
+    p.add_argument("target", type=float)
+    p = sub.add_parser("move", help="smooth move to TARGET [m]")
+    p.add_argument("target", type=float)
+    p.add_argument("--v-max", type=float, default=0.01, help="m/s")
+    p.add_argument("--a-max", type=float, default=0.5, help="m/s^2")
+    p = sub.add_parser("sine", help="xr = offset + amplitude sin(2 pi f t)")
+    p.add_argument("amplitude", type=float, help="m")
+    p.add_argument("frequency", type=float, help="Hz")
+    p.add_argument("--cycles", type=float, default=None)
+    p.add_argument("--offset", type=float, default=None, help="m (default: the present reference)")
+    p = sub.add_parser("controller", help="switch the control law")
+    p.add_argument("name", choices=["ar-cm", "cm", "pddo-a", "pddo-b"])
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.client import Client, ServiceError, ServiceTimeout
+
+    with Client(args.command_endpoint, args.telemetry_endpoint, timeout_s=args.timeout) as c:
+        try:
+            if args.cmd == "step":
+                res = c.step(args.target)
+            elif args.cmd == "move":
+                res = c.move_to(args.target, args.v_max, args.a_max)
+            elif args.cmd == "sine":
+                res = c.sine(args.amplitude, args.frequency, cycles=args.cycles, offset_m=args.offset)
+            elif args.cmd == "controller":
+                res = c.controller(args.name)
+            else:
+                res = c.request(args.cmd)
+        except ServiceError as exc:
+            print(json.dumps({"ok": False, "error": {"code": exc.code, "message": exc.message}}))
+            return 1
+        except ServiceTimeout as exc:
+            print(f"nctf client: {exc}", file=sys.stderr)
+            return 3
+    print(json.dumps({"ok": True, "result": res}, indent=2, default=str))
+    return 0
