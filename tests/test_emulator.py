@@ -1,0 +1,224 @@
+"""The real drivers (HwAxis via make_hw_axis) against the device emulator: the
+FrictionStage plant behind a pty and a socketcand server, in-process and as an
+`nctf emulate` subprocess. Each injected fault must end in its documented fault code."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers import cia402_framing as f
+from drivers.axis import make_hw_axis
+from hal.errors import FAULT_ACTUATOR, FAULT_BEAM, FAULT_SENSOR, HalError
+from hal.interfaces import ACTIVE, FAULT, INACTIVE
+from sim_backend.emulator import Emulator, EmulatorConfig, EmulatorControl
+from sim_backend.params import StageParams
+
+ROOT = Path(__file__).resolve().parents[1]
+PERIOD_S = 0.2          # nominal period handed to configure(): leaves room for generous timeouts
+
+
+@pytest.fixture(autouse=True)
+def fast_gil_switch():
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)     # the emulator thread shares this interpreter
+    yield
+    sys.setswitchinterval(old)
+
+
+@pytest.fixture
+def emu():
+    cfg = EmulatorConfig(pty_link="", can_port=0, control_port=0, rpdo_timeout_s=0.25, heartbeat_period_s=0.05)
+    e = Emulator(cfg, StageParams()).start()
+    yield e
+    e.close()
+
+
+def hw_section(pty_path, can_port, **amp):
+    a = {"interface": "socketcand", "host": "127.0.0.1", "port": can_port, "channel": "can0",
+         "tpdo_deadline_s": 0.05, "step_timeout_s": 2.0, "heartbeat_timeout_s": 2.0}
+    a.update(amp)
+    return {"interferometer": {"port": pty_path, "frame_timeout_s": 0.05, "startup_timeout_s": 2.0},
+            "amplifier": a}
+
+
+@pytest.fixture
+def axis(emu):
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    ax.configure(PERIOD_S)
+    yield ax
+    ax.close()
+
+
+def run_ticks(ax, current_a, n, dt_s=0.002):
+    x = None
+    for _ in range(n):
+        x = ax.read()
+        ax.write(current_a)
+        time.sleep(dt_s)
+    return x
+
+
+def test_configure_enable_and_the_stage_moves_the_right_way(emu, axis):
+    assert axis.state == INACTIVE
+    assert axis.interferometer.identity.startswith("NCTF-EMU")
+    axis.enable()
+    assert axis.state == ACTIVE
+    x0 = run_ticks(axis, 0.0, 5)
+    x1 = run_ticks(axis, +1.0, 100)     # Kf i = 6.12 N >> static friction 0.42 N
+    assert axis.fault_code == 0, axis.fault_detail
+    assert x1 - x0 > 1e-6
+    st = emu.status()
+    assert st["drive_state"] == "operation enabled"
+    assert st["applied_current_a"] == pytest.approx(1.0)
+    # the driver's position is the plant's, to the count (the plant moved on since)
+    assert abs(st["position_m"] - axis.read()) < 2e-3
+    v_up = st["velocity_m_per_s"]
+    assert v_up > 0
+    run_ticks(axis, -2.0, 100)
+    assert emu.status()["velocity_m_per_s"] < 0
+    assert axis.amplifier.actual_current_a == pytest.approx(-2.0)
+    axis.disable()
+    time.sleep(0.05)
+    assert emu.status()["applied_current_a"] == 0.0
+
+
+def test_beam_loss_is_a_beam_fault_and_reset_needs_the_beam(emu, axis):
+    axis.enable()
+    run_ticks(axis, 0.0, 3)
+    assert emu.command("beam_lost 1") == "ok"
+    x_good = axis.interferometer.position_m
+    x = run_ticks(axis, 0.5, 3)
+    assert axis.state == FAULT and axis.fault_code == FAULT_BEAM
+    assert x == x_good
+    wait_applied_zero(emu)
+    assert axis.reset() is False
+    emu.command("clear")
+    assert axis.reset() is True and axis.state == INACTIVE
+
+
+def wait_applied_zero(emu, timeout_s=3.0):
+    end = time.monotonic() + timeout_s
+    while emu.status()["applied_current_a"] != 0.0:
+        assert time.monotonic() < end, "the drive still applies a current after the fault"
+        time.sleep(0.01)
+
+
+def test_crc_corruption_is_a_sensor_fault(emu, axis):
+    axis.enable()
+    run_ticks(axis, 0.0, 3)
+    emu.command("corrupt_crc 1")
+    run_ticks(axis, 0.0, 2)
+    assert axis.fault_code == FAULT_SENSOR and "crc" in axis.fault_detail
+    wait_applied_zero(emu)
+
+
+def test_amplifier_fault_is_an_actuator_fault_and_persists_until_cleared(emu, axis):
+    axis.enable()
+    run_ticks(axis, 0.3, 3)
+    emu.command(f"amp_fault {f.EMCY_OVER_TEMPERATURE}")
+    run_ticks(axis, 0.3, 3)
+    assert axis.fault_code == FAULT_ACTUATOR
+    assert axis.amplifier.last_emcy_code == f.EMCY_OVER_TEMPERATURE
+    wait_applied_zero(emu)
+    assert axis.reset() is False            # cause persists: the drive stays in fault
+    emu.command("amp_fault 0")
+    assert axis.reset() is True
+    axis.enable()                           # an explicit enable brings it back
+    run_ticks(axis, 0.3, 3)
+    assert axis.fault_code == 0 and emu.status()["applied_current_a"] == pytest.approx(0.3)
+
+
+def test_drive_that_stops_answering_is_an_actuator_fault(emu, axis):
+    axis.enable()
+    run_ticks(axis, 0.2, 3)
+    emu.command("can_silent 1")
+    run_ticks(axis, 0.2, 3)
+    assert axis.fault_code == FAULT_ACTUATOR and "TPDO1" in axis.fault_detail
+
+
+def test_rpdo_timeout_trips_the_drive_watchdog(emu, axis):
+    axis.enable()
+    run_ticks(axis, 0.5, 3)
+    time.sleep(0.6)                          # > rpdo_timeout_s = 0.25: the host "hung"
+    assert emu.status()["drive_state"] == "fault"
+    assert emu.status()["applied_current_a"] == 0.0
+    run_ticks(axis, 0.5, 2)
+    assert axis.fault_code == FAULT_ACTUATOR
+    assert axis.amplifier.last_emcy_code == f.EMCY_RPDO_TIMEOUT
+
+
+def test_over_current_command_trips_the_drive(emu):
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port, current_limit_a=20.0))
+    ax.configure(PERIOD_S)
+    try:
+        ax.enable()
+        run_ticks(ax, 8.0, 3)                # beyond overcurrent_trip_a = 6.5 A
+        assert ax.fault_code == FAULT_ACTUATOR
+        assert ax.amplifier.last_emcy_code == f.EMCY_OVER_CURRENT
+    finally:
+        ax.close()
+
+
+def test_sensor_silence_is_a_sensor_fault_and_control_port_works(emu, axis):
+    ctl = EmulatorControl("127.0.0.1", emu.control_port)
+    try:
+        assert ctl("sensor_silent 1") == "ok"
+        assert ctl("nonsense").startswith("error")
+        axis.read()
+        assert axis.fault_code == FAULT_SENSOR and "timeout" in axis.fault_detail
+        st = json.loads(ctl("status")[3:])
+        assert st["faults"]["sensor_silent"] is True
+    finally:
+        ctl.close()
+
+
+def test_configure_fails_naming_the_device_when_the_drive_is_faulted(emu):
+    emu.command("amp_fault 0x3210")
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    with pytest.raises(HalError) as exc:
+        ax.configure(PERIOD_S)
+    msg = str(exc.value)
+    assert "amplifier node 1" in msg and str(emu.can_port) in msg and "fault" in msg
+    ax.close()
+
+
+def test_nctf_emulate_subprocess_end_to_end(tmp_path):
+    link = tmp_path / "ifm"
+    cfg = tmp_path / "emu.toml"
+    cfg.write_text((ROOT / "config" / "emulator.toml").read_text())
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "emulate", "--config", str(cfg),
+                             "--can-port", "0", "--control-port", "0", "--pty-link", str(link)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        ready = json.loads(line)
+        assert ready["event"] == "emulator_ready" and os.path.realpath(link) == ready["pty"]
+        ax = make_hw_axis(hw_section(str(link), ready["can_port"]))
+        ax.configure(PERIOD_S)
+        try:
+            ax.enable()
+            x0 = run_ticks(ax, 0.0, 3)
+            x1 = run_ticks(ax, 1.5, 100)
+            assert ax.fault_code == 0, ax.fault_detail
+            assert x1 - x0 > 1e-6
+            ctl = EmulatorControl("127.0.0.1", ready["control_port"])
+            ctl("amp_fault 0x2310")
+            run_ticks(ax, 1.5, 3)
+            assert ax.fault_code == FAULT_ACTUATOR
+            ctl.close()
+        finally:
+            ax.close()
+    finally:
+        proc.terminate()
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "emulator_stopped" in out
+    assert not link.exists()

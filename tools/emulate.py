@@ -1,0 +1,58 @@
+"""`nctf emulate`: run the emulated stage (plant of eq. 1 with LuGre friction) in real
+time as devices: the interferometer on a pty, the amplifier on a socketcand server on
+127.0.0.1, fault injection on a line-protocol TCP port. Runs until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="config/emulator.toml", help="emulator TOML ([emulator] and [stage])")
+    parser.add_argument("--can-port", type=int, default=None, help="override [emulator] can_port (0 = any free)")
+    parser.add_argument("--control-port", type=int, default=None, help="override [emulator] control_port (0 = any free)")
+    parser.add_argument("--pty-link", default=None, help="override [emulator] pty_link ('' = none)")
+    parser.add_argument("--condition", default=None, help="stage condition: default, mass_x2, friction_x4")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from hal.errors import NctfError
+    from sim_backend.emulator import Emulator, load_emulator_config
+
+    try:
+        conf = load_emulator_config(args.config)
+        cfg = conf.emulator
+        overrides = {k: v for k, v in (("can_port", args.can_port), ("control_port", args.control_port),
+                                        ("pty_link", args.pty_link)) if v is not None}
+        cfg = dataclasses.replace(cfg, **overrides)
+        params = conf.stage.with_condition(args.condition) if args.condition else conf.stage
+        emu = Emulator(cfg, params)
+    except NctfError as exc:
+        print(f"nctf emulate: {exc}", file=sys.stderr)
+        return 2
+    done = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        done.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    emu.start()
+    # one JSON line on stdout: what a test or a person needs to connect
+    print(json.dumps({"event": "emulator_ready", **emu.endpoints(), "can_port": emu.can_port,
+                      "control_port": emu.control_port, "channel": cfg.can_channel, "node_id": cfg.node_id}),
+          flush=True)
+    try:
+        while not done.wait(0.5):
+            pass
+    finally:
+        emu.close()
+        print(json.dumps({"event": "emulator_stopped"}), flush=True)
+    return 0
