@@ -318,7 +318,7 @@ def test_pddo_observer_does_not_wind_up():
     law = make_law("pddo-b", design=paper_design(), pddo=load_pddo_all(), period_s=T, current_limit_a=2.0)
     law.reset(0.0, 0.0)
     dh = []
-    for _ in range(2000):                  # stuck table, huge PD demand
+    for _ in range(10000):                  # stuck table, huge PD demand (4 s: several observer time constants)
         assert law.step(10e-3, 0.0) == 2.0
         dh.append(law.u_p2)
     # the observer sees the clamped 2 A and no motion: d_hat -> -2 A, not -(Kp e)
