@@ -96,6 +96,7 @@ class DeployConfig:
     stage_table: dict[str, Any] = field(default_factory=dict)
     #: the hw backend's [hw] table, read from loop.hw_file
     hw_table: dict[str, Any] = field(default_factory=dict)
+    hw_path: str = ""
     #: directory the relative paths are resolved against
     base_dir: str = "."
     path: str = "<config>"
@@ -133,7 +134,9 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
         hw = cfg.read_toml(hw_path)
         if set(hw) != {"hw"}:
             raise ConfigError(f"{hw_path}: must hold exactly one [hw] table, has {sorted(hw)}")
-        out = _replace(out, hw_table=dict(hw["hw"]))
+        from drivers.config import hw_config
+        hw_config(hw["hw"], f"{hw_path} [hw]")   # strict check now: fail at start-up naming file and key
+        out = _replace(out, hw_table=dict(hw["hw"]), hw_path=str(hw_path))
     return out
 
 

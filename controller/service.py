@@ -68,7 +68,7 @@ def build_axis(cfg: DeployConfig) -> Axis:
     from hal.registry import make_axis
     if cfg.loop.backend == "sim":
         return make_axis("sim", cfg.stage_table, seed=cfg.loop.seed)
-    return make_axis("hw", cfg.hw_table)
+    return make_axis("hw", cfg.hw_table, where=f"{cfg.hw_path} [hw]")
 
 
 class Service:
@@ -461,6 +461,11 @@ class Service:
                 pub.status(self.status())
             if n_run % summary_every == 0 and self._summary_overruns:
                 self._overrun_summary()
+
+    def rebase_clock(self) -> None:
+        """Make the next tick due one period from now, keeping the tick index (after
+        the loop was paused on purpose, e.g. by the benchmark; not an overrun)."""
+        self._t0_ns = self.clock.now_ns() + self.period_ns - self._k_next * self.period_ns
 
     def run_ticks(self, n: int) -> None:
         """Run n more ticks without shutting down (tests, under a VirtualClock)."""
