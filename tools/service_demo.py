@@ -1,0 +1,134 @@
+"""The main job (`nctf demo`): start `nctf serve --config config/sim.toml` as a
+subprocess (the service on the in-process emulated stage), and as a client: enable,
+run the paper's 1 mm step and a 1 mm / 0.5 Hz sine, record the telemetry, print the
+section-4 metrics of both (controller.metrics) and the loop timing figures, write the
+traces (.npz) and plots (.png), and stop the service cleanly (SIGTERM, exit 0, final
+state disabled with zero current)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="out/demo", help="directory for traces and plots")
+    parser.add_argument("--config", default=str(ROOT / "config" / "sim.toml"))
+
+
+def _start(config: str, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "serve", "--config", config,
+                             "--command", "tcp://127.0.0.1:*", "--telemetry", "tcp://127.0.0.1:*",
+                             "--log-file", str(log)], cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if log.exists():
+            for line in log.read_text().splitlines():
+                ev = json.loads(line)
+                if ev.get("event") == "listening":
+                    return proc, ev
+        if proc.poll() is not None:
+            raise RuntimeError(f"nctf serve exited with {proc.returncode} (see {log})")
+        time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError("nctf serve did not start")
+
+
+def _collect(client: Any, seconds: float) -> tuple[dict[str, np.ndarray], int]:
+    from controller.client import concat
+    batches, gaps = [], 0
+    t_end = time.monotonic() + seconds
+    for b in client.subscribe(("tlm",), timeout_s=2.0):
+        batches.append(b)
+        gaps += b.gap
+        if time.monotonic() >= t_end:
+            break
+    return concat(batches), gaps
+
+
+def _timing(tr: dict[str, np.ndarray]) -> dict[str, float]:
+    late, comp = tr["late"] * 1e6, tr["compute"] * 1e6
+    return {"late_median_us": float(np.median(late)), "late_p99_us": float(np.percentile(late, 99)),
+            "late_max_us": float(late.max()), "compute_median_us": float(np.median(comp)),
+            "compute_p99_us": float(np.percentile(comp, 99)), "compute_max_us": float(comp.max())}
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.client import Client
+    from controller.metrics import sine_metrics, step_metrics
+    from tools.plot import plot
+    from tools.record import save
+
+    out = Path(getattr(args, "out", None) or "out/demo")
+    config = getattr(args, "config", None) or str(ROOT / "config" / "sim.toml")
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "serve.log"
+    log.write_text("")
+    proc, ep = _start(config, log)
+    print(f"service started (pid {proc.pid}): commands {ep['command']}, telemetry {ep['telemetry']}; log {log}")
+    results: dict[str, Any] = {}
+    try:
+        with Client(ep["command"], ep["telemetry"], timeout_s=5.0) as c:
+            if not c.wait_subscribed(10.0):
+                raise RuntimeError("no telemetry from the service")
+            c.enable()
+            st = c.status()
+            x0 = st["x"]
+            print(f"enabled: controller {st['controller']}, x = {x0 * 1e9:.1f} nm")
+            # -- 1 mm step (the paper's positioning experiment) ------------------------------
+            target = x0 + 1e-3
+            rep = c.step(target)
+            tr, gaps = _collect(c, 2.2)
+            t_step = rep["t0"]
+            sm = step_metrics(tr["t"], tr["xr"], tr["x"], t_step, x0, target)
+            save(out / "step.npz", tr, gaps, 0, 400e-6, kind="step", t_step=t_step, target=target)
+            plot(out / "step.npz", title="1 mm step, AR-CM (nctf serve, sim backend)")
+            results["step"] = {**sm, "gaps": gaps, "timing": _timing(tr)}
+            # -- 1 mm / 0.5 Hz sine (the tracking experiment) --------------------------------
+            c.move_to(x0, 5e-3, 0.05)
+            _collect(c, 1.0)
+            rep = c.sine(1e-3, 0.5, cycles=3, offset_m=x0)
+            tr, gaps = _collect(c, 6.2)
+            qm = sine_metrics(tr["t"], tr["xr"], tr["x"], 0.5, rep["t0"])
+            save(out / "sine.npz", tr, gaps, 0, 400e-6, kind="sine", t0=rep["t0"], amplitude=1e-3, frequency=0.5)
+            plot(out / "sine.npz", title="1 mm / 0.5 Hz sine, AR-CM (nctf serve, sim backend)")
+            results["sine"] = {**qm, "gaps": gaps, "timing": _timing(tr)}
+            st = c.status()
+            results["status"] = {k: st[k] for k in ("state", "overruns", "skipped_ticks", "late_max_s",
+                                                    "compute_max_s", "batches_sent", "batches_dropped", "rt")}
+            c.disable()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        code = proc.wait(30)
+    final = [json.loads(ln) for ln in log.read_text().splitlines() if '"final_state"' in ln]
+    fin = final[-1] if final else {}
+    s, q = results["step"], results["sine"]
+    print("\n1 mm step:   tr = {:.1f} ms, os = {:.2f} %, ts(100 nm) = {:.1f} ms, accuracy = {:.1f} nm, lost batches {}"
+          .format(s["tr_s"] * 1e3, s["os_pct"], s["ts_s"] * 1e3, s["accuracy_m"] * 1e9, s["gaps"]))
+    print("1 mm sine:   max |e| = {:.2f} um, e_rms = {:.2f} um (0.5 Hz, periods 2-3), lost batches {}"
+          .format(q["max_err_m"] * 1e6, q["e_rms_m"] * 1e6, q["gaps"]))
+    for name in ("step", "sine"):
+        t = results[name]["timing"]
+        print(f"loop timing ({name} record): lateness median {t['late_median_us']:.2f} us, p99 {t['late_p99_us']:.1f} us, "
+              f"max {t['late_max_us']:.0f} us; compute median {t['compute_median_us']:.1f} us, "
+              f"p99 {t['compute_p99_us']:.1f} us, max {t['compute_max_us']:.0f} us (period 400 us)")
+    st = results["status"]
+    print(f"service: overruns {st['overruns']} (skipped {st['skipped_ticks']} periods), batches sent "
+          f"{st['batches_sent']}, dropped {st['batches_dropped']}, rt {st['rt']}")
+    print(f"stopped with SIGTERM: exit {code}; final state: axis {fin.get('axis_state')}, "
+          f"commanded {fin.get('commanded_current_a')} A, coil {fin.get('applied_current_a')} A")
+    print(f"traces and plots: {out}/step.npz, step.png, sine.npz, sine.png")
+    (out / "demo.json").write_text(json.dumps({**results, "exit_code": code, "final_state": fin}, indent=2))
+    ok = code == 0 and fin.get("applied_current_a") == 0.0 and fin.get("axis_state") in ("inactive", "fault")
+    return 0 if ok else 1
