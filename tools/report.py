@@ -107,6 +107,10 @@ def _m(results, exp, cond, inp, ctrl, metric) -> float:
     return float("nan") if v is None else v
 
 
+def _pair(results, exp, cond, inp, metric, a, b) -> tuple[float, float]:
+    return _m(results, exp, cond, inp, a, metric), _m(results, exp, cond, inp, b, metric)
+
+
 def _tag(cond: str, inp: str) -> str:
     return f"{COND_LABEL.get(cond, cond)} {INPUT_LABEL.get(inp, inp)}"
 
@@ -132,8 +136,8 @@ def claim_c2(results: dict) -> tuple[str, str]:
     """AR-CM overshoots less and settles sooner than CM (mean OS and mean ts), per condition x step."""
     oks, parts = [], []
     for cond, inp in _cases(results, "positioning", STEPS):
-        a_os, c_os = _m(results, "positioning", cond, inp, "ar-cm", "os_pct"), _m(results, "positioning", cond, inp, "cm", "os_pct")
-        a_ts, c_ts = _m(results, "positioning", cond, inp, "ar-cm", "ts_s"), _m(results, "positioning", cond, inp, "cm", "ts_s")
+        a_os, c_os = _pair(results, "positioning", cond, inp, "os_pct", "ar-cm", "cm")
+        a_ts, c_ts = _pair(results, "positioning", cond, inp, "ts_s", "ar-cm", "cm")
         ok = a_os < c_os and a_ts < c_ts
         oks.append(ok)
         parts.append(f"{_tag(cond, inp)}: OS {fmt(a_os)} vs {fmt(c_os)} %, ts {fmt(a_ts)} vs {fmt(c_ts)} s "
@@ -145,7 +149,7 @@ def claim_c3(results: dict) -> tuple[str, str]:
     """mass x2: CM overshoots strongly (OS > 10 %) while AR-CM stays below 1 %."""
     oks, parts = [], []
     for cond, inp in _cases(results, "positioning", STEPS, ("mass_x2",)):
-        a_os, c_os = _m(results, "positioning", cond, inp, "ar-cm", "os_pct"), _m(results, "positioning", cond, inp, "cm", "os_pct")
+        a_os, c_os = _pair(results, "positioning", cond, inp, "os_pct", "ar-cm", "cm")
         ok = c_os > 10.0 and a_os < 1.0
         oks.append(ok)
         parts.append(f"{_tag(cond, inp)}: CM OS {fmt(c_os)} % (needs > 10), AR-CM OS {fmt(a_os)} % (needs < 1) "
@@ -186,7 +190,7 @@ def claim_c6(results: dict) -> tuple[str, str]:
     """AR-CM's tracking RMS error is below PDDO-B's for every condition and sine input."""
     oks, parts = [], []
     for cond, inp in _cases(results, "tracking", SINES):
-        a, b = _m(results, "tracking", cond, inp, "ar-cm", "e_rms_m"), _m(results, "tracking", cond, inp, "pddo-b", "e_rms_m")
+        a, b = _pair(results, "tracking", cond, inp, "e_rms_m", "ar-cm", "pddo-b")
         oks.append(a < b)
         parts.append(f"{_tag(cond, inp)}: {fmt(a * 1e6)} vs {fmt(b * 1e6)} um {'ok' if a < b else 'FAILS'}")
     return _verdict(oks), "e_rms AR-CM vs PDDO-B: " + "; ".join(parts) + "."
@@ -215,7 +219,7 @@ def claim_c8(results: dict) -> tuple[str, str]:
     inp = "sine_50um_1hz"
     red = {}
     for cond, _ in _cases(results, "tracking", (inp,)):
-        a, c = _m(results, "tracking", cond, inp, "ar-cm", "max_err_m"), _m(results, "tracking", cond, inp, "cm", "max_err_m")
+        a, c = _pair(results, "tracking", cond, inp, "max_err_m", "ar-cm", "cm")
         red[cond] = ((c - a) / c * 100.0, a, c)
     if "default" not in red:
         return NOT_EVALUATED, "no default-condition 50 um / 1 Hz tracking runs."
@@ -227,7 +231,8 @@ def claim_c8(results: dict) -> tuple[str, str]:
 
 
 CLAIMS = (
-    ("C1", "AR-CM settles 1 and 5 mm steps to within 100 nm without overshoot (OS < 1 %) and holds ~10 nm accuracy (<= 15 nm)", claim_c1),
+    ("C1", "AR-CM settles 1 and 5 mm steps to within 100 nm without overshoot (OS < 1 %) and holds ~10 nm "
+           "accuracy (<= 15 nm)", claim_c1),
     ("C2", "AR-CM overshoots less and settles sooner than CM", claim_c2),
     ("C3", "mass x2: CM overshoots strongly (> 10 %), AR-CM stays below 1 %", claim_c3),
     ("C4", "PDDO-B overshoots strongly (> 30 %) in every condition", claim_c4),
@@ -265,8 +270,9 @@ def positioning_tables(results: dict, paper: dict | None, faulted: dict | None =
     for cond in _ordered(pos, CONDITIONS):
         for inp in _ordered(pos[cond], STEPS):
             ctrls = _ordered(pos[cond][inp], CONTROLLERS)
+            n_reps = len(_values(results, "positioning", cond, inp, ctrls[0], "ts_s") or [])
             lines.append(f"**Positioning, {COND_LABEL.get(cond, cond)}, {INPUT_LABEL.get(inp, inp)}** "
-                         f"(ours (paper); n = {len(_values(results, 'positioning', cond, inp, ctrls[0], 'ts_s') or [])} reps"
+                         f"(ours (paper); n = {n_reps} reps"
                          f"{_fault_note(faulted, ('positioning', cond, inp))})")
             lines.append("")
             rows = []
@@ -388,7 +394,7 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
     figs: list[tuple[str, str]] = []
     # Figs. 5/6: step responses, with the +-100 nm zoom around the target
     for cond, inp in _present(results, "positioning", CONDITIONS, STEPS):
-        trs = [(c, traces[("positioning", cond, inp, c)]) for c in CONTROLLERS if ("positioning", cond, inp, c) in traces]
+        trs = [(c, traces[k]) for c in CONTROLLERS if (k := ("positioning", cond, inp, c)) in traces]
         if not trs:
             continue
         fig, (a0, a1) = _axes(1, 2, f"Step responses, {_tag(cond, inp)} ({_reps(trs)})")
@@ -430,7 +436,8 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         if nct_e.size >= 2:
             eg = np.linspace(-height, height, 2001)
             curves.append(("NCT", eg, -np.sign(eg) * np.interp(np.abs(eg), nct_e, nct_de), "k"))
-        fig, (a0, a1) = _axes(1, 2, f"Phase plane, {_tag('default', inp)} ({_reps(trs)}; e' by D(z), Td = {fmt(td_s)} s)")
+        fig, (a0, a1) = _axes(1, 2, f"Phase plane, {_tag('default', inp)} "
+                                    f"({_reps(trs)}; e' by D(z), Td = {fmt(td_s)} s)")
         _plot(a0, [(lb, x * 1e3, y * 1e3, col) for lb, x, y, col in curves], "e, mm", "e', mm/s",
               xlim=(-0.05 * height * 1e3, 1.05 * height * 1e3),
               ylim=tuple(v * 1e3 for v in _window_ylim(es, des, -0.05 * height, 1.05 * height)))
@@ -438,7 +445,8 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         _plot(a1, [(lb, x * 1e6, y * 1e6, col) for lb, x, y, col in curves], "e, um", "e', um/s",
               "zoom near the origin", xlim=(-0.3 * z * 1e6, z * 1e6),
               ylim=tuple(v * 1e6 for v in _window_ylim(es, des, -0.3 * z, z)))
-        figs.append((f"Phase plane AR-CM vs CM, {_tag('default', inp)}", _save(fig, figdir / f"phase-default-{inp}.png")))
+        figs.append((f"Phase plane AR-CM vs CM, {_tag('default', inp)}",
+                     _save(fig, figdir / f"phase-default-{inp}.png")))
     # Figs. 3b/3c: lambda selection
     lam = [(c, traces[("lambda", "default", LAMBDA_STEP, c)]) for c in ("ar-cm_n1", "ar-cm_n2", "ar-cm_n3")
            if ("lambda", "default", LAMBDA_STEP, c) in traces]
@@ -523,16 +531,19 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
         f"- command: `{meta.get('command', '-')}`",
         f"- created: {meta.get('created', '-')}; design file: `{meta.get('design_file', '-')}`",
         f"- repetitions: {ec.get('reps', '-')} (noise seeds 1000 + rep); interferometer noise "
-        f"{fmt((ec.get('sensor_noise_m') or 0) * 1e9)} nm rms, resolution {fmt((st.get('sensor_resolution_m') or 0) * 1e9)} nm; "
+        f"{fmt((ec.get('sensor_noise_m') or 0) * 1e9)} nm rms, resolution "
+        f"{fmt((st.get('sensor_resolution_m') or 0) * 1e9)} nm; "
         f"period {fmt((ec.get('period_s') or 0) * 1e6)} us",
         f"- stage: mass {g(st, 'mass_kg')} kg, force constant {g(st, 'force_constant_n_per_a')} N/A, viscous "
         f"{g(st, 'viscous_n_s_per_m')} N s/m, Coulomb {g(st, 'coulomb_n')} N, static {g(st, 'static_n')} N, "
         f"Stribeck velocity {g(st, 'stribeck_velocity_m_per_s')} m/s, current limit {g(st, 'current_limit_a')} A, "
         f"delay {g(st, 'delay_periods')} periods",
         "- conditions: " + ", ".join(f"{k} {v or '(nominal)'}" for k, v in meta.get("conditions", {}).items()),
-        f"- design: beta {g(ds, 'beta_1_per_s')} 1/s, n {g(ds, 'n')} (lambda {g(ds, 'lambda_s')} s), Td {g(ds, 'td_s')} s, "
-        f"zeta {g(ds, 'zeta')}, wn {g(ds, 'wn_rad_per_s')} rad/s, Kp {g(ds, 'kp_a_s_per_m')} A s/m, Ki {g(ds, 'ki_a_per_m')} A/m",
-        f"- {len(doc.get('runs', []))} runs, {fmt(meta.get('simulated_s'))} simulated s in {fmt(meta.get('wall_s'))} s wall "
+        f"- design: beta {g(ds, 'beta_1_per_s')} 1/s, n {g(ds, 'n')} (lambda {g(ds, 'lambda_s')} s), "
+        f"Td {g(ds, 'td_s')} s, zeta {g(ds, 'zeta')}, wn {g(ds, 'wn_rad_per_s')} rad/s, "
+        f"Kp {g(ds, 'kp_a_s_per_m')} A s/m, Ki {g(ds, 'ki_a_per_m')} A/m",
+        f"- {len(doc.get('runs', []))} runs, {fmt(meta.get('simulated_s'))} simulated s "
+        f"in {fmt(meta.get('wall_s'))} s wall "
         f"with {meta.get('jobs', '-')} processes",
         f"- paper values: `{paper_path}`" if paper_path else
         "- paper values: **paper-results.toml not found; the tables show our numbers only**",
@@ -570,7 +581,8 @@ def write_report(out_dir: Path | str, paper_toml: Path | str | None = None) -> P
               "accuracy values.", ""]
     lines += positioning_tables(results, paper, faulted_cases)
     lines += ["## Tracking (Tables 5-7)", ""] + tracking_tables(results, paper, faulted_cases)
-    lines += ["## lambda selection (Fig. 3b/3c, section 3.2 IV)", "", "AR-CM, default condition, averages over the reps.", ""]
+    lines += ["## lambda selection (Fig. 3b/3c, section 3.2 IV)", "",
+              "AR-CM, default condition, averages over the reps.", ""]
     lines += lambda_table(results)
     lines += ["## Claims of the paper", "",
               "Evaluated on our means over the reps. A claim quantified over several conditions/inputs is "
