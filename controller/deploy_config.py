@@ -111,7 +111,7 @@ _SECTIONS = {"loop": LoopSection, "rt": RtSection, "limits": Limits, "commands":
 
 
 def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = ".") -> DeployConfig:
-    unknown = sorted(set(data) - set(_SECTIONS))
+    unknown = sorted(set(data) - set(_SECTIONS) - {"hw"})
     if unknown:
         raise ConfigError(f"{where}: unknown section [{unknown[0]}]; known sections: {', '.join(_SECTIONS)}")
     parts: dict[str, Any] = {}
@@ -127,16 +127,24 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
                           f"the travel range +-{out.stage.travel_limit_m}")
     if out.rt.spin_s >= out.loop.period_s:
         raise ConfigError(f"{where} [rt]: key 'spin_s' = {out.rt.spin_s} must be below [loop] period_s")
+    if "hw" in data and out.loop.hw_file:
+        raise ConfigError(f"{where}: give the [hw] table inline or [loop] hw_file, not both")
     if out.loop.backend == "hw":
-        if not out.loop.hw_file:
-            raise ConfigError(f"{where} [loop]: key 'hw_file' is required with backend = \"hw\"")
-        hw_path = out.resolve(out.loop.hw_file)
-        hw = cfg.read_toml(hw_path)
-        if set(hw) != {"hw"}:
-            raise ConfigError(f"{hw_path}: must hold exactly one [hw] table, has {sorted(hw)}")
+        if "hw" in data:             # inline [hw] table
+            hw_path, table = where, data["hw"]
+        elif out.loop.hw_file:       # a file holding only the [hw] table
+            hw_path = str(out.resolve(out.loop.hw_file))
+            hw = cfg.read_toml(hw_path)
+            if set(hw) != {"hw"}:
+                raise ConfigError(f"{hw_path}: must hold exactly one [hw] table, has {sorted(hw)}")
+            table = hw["hw"]
+        else:
+            raise ConfigError(f"{where} [loop]: backend = \"hw\" needs a [hw] table or key 'hw_file'")
         from drivers.config import hw_config
-        hw_config(hw["hw"], f"{hw_path} [hw]")   # strict check now: fail at start-up naming file and key
-        out = _replace(out, hw_table=dict(hw["hw"]), hw_path=str(hw_path))
+        hw_config(table, f"{hw_path} [hw]")   # strict check now: fail at start-up naming file and key
+        out = _replace(out, hw_table=dict(table), hw_path=hw_path)
+    elif "hw" in data:
+        raise ConfigError(f"{where}: a [hw] table needs [loop] backend = \"hw\"")
     return out
 
 

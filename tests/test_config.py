@@ -1,0 +1,92 @@
+"""The deployment config loader (controller.deploy_config): the shipped files load; an
+unknown section or key, a wrong type or an out-of-range value fails at start-up naming
+the file and the key; the serve command refuses to start on such a file."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from controller import deploy_config as dc
+from hal.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = (ROOT / "config" / "sim.toml").read_text()
+
+
+@pytest.mark.parametrize("name", ["sim", "emulated", "stage-pc"])
+def test_shipped_deployment_files_load(name):
+    cfg = dc.load(ROOT / "config" / f"{name}.toml")
+    assert cfg.loop.period_s == 400e-6 and cfg.zmq.batch_ticks == 25
+    assert cfg.zmq.command.startswith("tcp://127.0.0.1:")      # loopback by default
+    assert cfg.limits.soft_travel_m < cfg.stage.travel_limit_m == 22e-3
+    if name == "sim":
+        assert cfg.loop.backend == "sim" and cfg.hw_table == {}
+    else:
+        assert cfg.loop.backend == "hw" and "interferometer" in cfg.hw_table and cfg.hw_path.endswith(".toml")
+
+
+def write(tmp_path, text, name="dep.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("old, new, key", [
+    ("[zmq]", "[zmq]\nbatch_tics = 10", "batch_tics"),                       # unknown key
+    ("fifo_priority = 80", 'fifo_priority = "high"', "fifo_priority"),       # wrong type
+    ("fifo_priority = 80", "fifo_priority = 120", "fifo_priority"),          # out of range
+    ("period_s = 400e-6", "period_s = -1.0", "period_s"),
+    ("soft_travel_m = 20e-3", "soft_travel_m = 30e-3", "soft_travel_m"),     # outside +-22 mm
+    ("gc_freeze = true", "gc_freeze = 1", "gc_freeze"),
+    ("[stage]", "[stage]\nmass = 3.0", "mass"),                              # unknown stage key
+    ('backend = "sim"', 'backend = "sims"', "backend"),
+    ('level = "info"', 'level = "loud"', "level"),
+])
+def test_bad_values_name_the_file_and_the_key(tmp_path, old, new, key):
+    assert old in SIM
+    p = write(tmp_path, SIM.replace(old, new, 1))
+    with pytest.raises(ConfigError) as ei:
+        dc.load(p)
+    msg = str(ei.value)
+    assert str(p) in msg and key in msg
+
+
+def test_unknown_section_and_missing_file(tmp_path):
+    p = write(tmp_path, SIM + "\n[zmqq]\nx = 1\n")
+    with pytest.raises(ConfigError, match=r"unknown section \[zmqq\]"):
+        dc.load(p)
+    with pytest.raises(ConfigError, match="no such config file"):
+        dc.load(tmp_path / "nope.toml")
+
+
+def test_cross_checks(tmp_path):
+    p = write(tmp_path, SIM.replace("spin_s = 100e-6", "spin_s = 500e-6"))
+    with pytest.raises(ConfigError, match="spin_s"):
+        dc.load(p)
+    p = write(tmp_path, SIM.replace('backend = "sim"', 'backend = "hw"'))
+    with pytest.raises(ConfigError, match="hw_file"):
+        dc.load(p)
+    p = write(tmp_path, SIM + "\n[hw.interferometer]\nbaud = 3\n")
+    with pytest.raises(ConfigError, match=r"\[hw\]"):   # [hw] without backend hw
+        dc.load(p)
+
+
+def test_hw_table_is_checked_strictly_at_load(tmp_path):
+    hw = (ROOT / "config" / "hw-emulated.toml").read_text().replace("baudrate =", "baud_rate =", 1)
+    write(tmp_path, hw, "hw-x.toml")
+    text = (ROOT / "config" / "emulated.toml").read_text().replace("hw-emulated.toml", "hw-x.toml")
+    p = write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        dc.load(p)
+    assert "hw-x.toml" in str(ei.value) and "baud_rate" in str(ei.value)
+
+
+def test_serve_refuses_to_start_on_a_bad_file(tmp_path):
+    p = write(tmp_path, SIM.replace("[zmq]", "[zmq]\nhwm = 5", 1))
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "serve", "--config", str(p)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "hwm" in out.stderr and str(p) in out.stderr

@@ -1,0 +1,90 @@
+"""The real-time clock pieces (controller.rt): absolute deadlines without drift, sleep
+then spin, the overrun skip policy, the virtual clock, and the best-effort set-up
+reporting every step. Nothing here measures real time."""
+
+from __future__ import annotations
+
+import gc
+
+from controller.rt import RtClock, VirtualClock, schedule, setup_realtime
+
+T = 400_000  # ns
+
+
+def test_schedule_skips_missed_periods_instead_of_bursting():
+    t0 = 1_000_000
+    assert schedule(5, t0 + 5 * T + 10, t0, T) == (5, 0)           # 10 ns late: run it
+    assert schedule(5, t0 + 5 * T + T - 1, t0, T) == (5, 0)        # just inside its period
+    assert schedule(5, t0 + 6 * T, t0, T) == (6, 1)                # the next deadline has come: skip 1
+    assert schedule(5, t0 + 5 * T + 2.5 * T, t0, T) == (7, 2)      # 2.5 periods late: run 7, late 0.5 T
+
+
+class FakeTime:
+    """A monotonic clock that advances by `step` ns per reading and by the sleeps."""
+
+    def __init__(self, step=1_000):
+        self.t = 0
+        self.step = step
+        self.sleeps = []
+        self.reads = 0
+
+    def now(self):
+        self.t += self.step
+        self.reads += 1
+        return self.t
+
+    def sleep(self, s):
+        self.sleeps.append(s)
+        self.t += int(s * 1e9) + 30_000   # the OS wakes us 30 us late
+
+
+def test_sleep_then_spin_reaches_the_deadline_exactly_and_sleeps_short_of_it():
+    ft = FakeTime()
+    clk = RtClock(spin_s=100e-6, now_ns=ft.now, sleep=ft.sleep)
+    deadline = 1_000_000
+    now = clk.wait_until(deadline)
+    assert deadline <= now < deadline + 2 * ft.step        # woke within one clock reading of the deadline
+    # slept until 100 us before the deadline (measured at t = 1 us)
+    assert ft.sleeps == [(deadline - 100_000 - 1_000) * 1e-9]
+    # past deadline: no sleep at all, returns at once
+    n = len(ft.sleeps)
+    now2 = clk.wait_until(deadline)
+    assert len(ft.sleeps) == n and now2 > deadline
+
+
+def test_absolute_deadlines_do_not_drift():
+    ft = FakeTime(step=700)
+    clk = RtClock(spin_s=50e-6, now_ns=ft.now, sleep=ft.sleep)
+    t0 = 10_000
+    for k in range(1000):
+        now = clk.wait_until(t0 + k * T)
+        late = now - (t0 + k * T)
+        assert 0 <= late < 2 * 700
+    # after 1000 ticks we are at 1000 T, not 1000 (T + overhead)
+    assert ft.t < t0 + 1000 * T
+
+
+def test_virtual_clock_lateness_is_injected_once():
+    c = VirtualClock()
+    c.add_lateness(1, 1e-3)
+    assert c.wait_until(T) == T
+    assert c.wait_until(2 * T) == 2 * T + 1_000_000
+    assert c.wait_until(3 * T) == 2 * T + 1_000_000           # already past: no wait
+    assert c.wait_until(10 * T) == 10 * T
+
+
+def test_setup_reports_every_step_and_refusals(monkeypatch):
+    import os
+    was_enabled = gc.isenabled()
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    rep = setup_realtime(fifo_priority=50, cpu=0, mlockall=False, gc_freeze=False)
+    steps = {r["step"]: r for r in rep}
+    assert set(steps) == {"cpu_affinity", "sched_fifo", "mlockall", "gc_freeze"}
+    assert not steps["sched_fifo"]["applied"] and "not permitted" in steps["sched_fifo"]["detail"]
+    assert not steps["cpu_affinity"]["applied"]
+    assert steps["mlockall"]["detail"] == "not requested"
+    assert gc.isenabled() == was_enabled
