@@ -69,8 +69,7 @@ class Interferometer:
         self._none: tuple = ()
         self._timeout_s = cfg.frame_timeout_s
         self._tolerance = cfg.bad_frame_tolerance
-        self._owed = 0           # triggers not answered yet
-        self._expected = -1      # next sequence number (-1: accept any, after a resync)
+        self._expected = -1      # seq of the next trigger's answer (-1: accept any, after a resync)
         self._consecutive_bad = 0
         self.position_m = 0.0
         self.count = 0
@@ -125,7 +124,6 @@ class Interferometer:
         if self._ser is not None:
             self._ser.reset_input_buffer()
         self._parser.reset()
-        self._owed = 0
         self._expected = -1
         self._consecutive_bad = 0
 
@@ -211,29 +209,33 @@ class Interferometer:
         deadline = perf() + self._timeout_s
         err = _NO_ERR
         answer = False
-        seen = False
+        # the board numbers every frame it sends: the answer to this trigger carries
+        # `this_seq`; frames "behind" it answer earlier, timed-out triggers and are skipped
+        this_seq = self._expected
+        if this_seq >= 0:
+            self._expected = (this_seq + 1) & 0xFF
         try:
-            # late answers to earlier timed-out triggers are already waiting: take them first
+            # late answers may already be waiting: take them in before triggering
             fcntl.ioctl(fd, termios.FIONREAD, self._inq, True)
             if self._inq[0] > 0:
                 self._iov[0] = p.tail()
                 p.commit(os.readv(fd, self._iov))
             os.write(fd, REQ_POSITION)
-            self._owed += 1
             while True:
                 while p.next_frame():
-                    seen = True
                     if not p.crc_ok:
                         err = _E_CRC
                         continue
                     seq = p.seq
-                    gap = self._expected >= 0 and seq != self._expected
+                    gap = False
+                    if this_seq >= 0:
+                        d = (seq - this_seq) & 0xFF
+                        if d >= 128:
+                            self.late_frames += 1    # answer to an earlier trigger
+                            continue
+                        if d != 0:
+                            gap = True               # frames lost, or the board skipped
                     self._expected = (seq + 1) & 0xFF
-                    if self._owed > 0:
-                        self._owed -= 1
-                    if self._owed > 0:
-                        self.late_frames += 1        # answer to an earlier trigger: skip it
-                        continue
                     answer = True
                     status = p.status
                     if not status & ST_BEAM_OK:
@@ -269,12 +271,8 @@ class Interferometer:
             self.detail = D_IO
             self.bad_frames += 1
             return FAULT_SENSOR
-        if not answer:
-            # in sync again if anything came; otherwise the last trigger may still answer late
-            self._owed = 0 if seen else 1
-            self._expected = -1     # the lost frame's seq is unknown: accept the next one
-            if err == _NO_ERR:
-                err = _E_TIMEOUT
+        if not answer and err == _NO_ERR:
+            err = _E_TIMEOUT
         if err == _NO_ERR:
             self._consecutive_bad = 0
             return FAULT_NONE

@@ -256,6 +256,9 @@ class Cia402Drive:
             t = min(t, self.last_rpdo_s + self.rpdo_timeout_s)
         return t
 
+    def watchdog_due(self, now: float) -> bool:
+        return self.state == OP_ENABLED and now - self.last_rpdo_s > self.rpdo_timeout_s
+
     def on_time(self, now: float) -> None:
         flt = self.faults
         if self.state == OP_ENABLED and now - self.last_rpdo_s > self.rpdo_timeout_s:

@@ -47,6 +47,7 @@ class EmulatorConfig:
     heartbeat_period_s: float = field(default=0.1, metadata=rng(1e-3, 10.0, "NMT heartbeat period"))
     max_advance_s: float = field(default=1.0, metadata=rng(1e-3, 100.0, "longest single plant advance (after a stall)"))
     seed: int = field(default=0, metadata=rng(0, 2**31, "plant noise seed"))
+    rt_priority: int = field(default=0, metadata=rng(0, 99, "SCHED_FIFO priority of the emulator thread (0 = normal); best effort"))
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,7 @@ class Emulator:
         self._ctl_clients: dict[socket.socket, str] = {}
         self._thread: threading.Thread | None = None
         self._running = False
+        self.rt_applied = "not started"
         self._sel = selectors.DefaultSelector()
         # pty: keep the slave open ourselves so the master never sees EIO between clients
         self._master, self._slave = pty.openpty()
@@ -311,7 +313,19 @@ class Emulator:
         except OSError:
             pass
 
+    def _apply_rt_priority(self) -> None:
+        prio = self.cfg.rt_priority
+        if prio <= 0:
+            self.rt_applied = "normal scheduling"
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))  # this thread only (Linux)
+            self.rt_applied = f"SCHED_FIFO {prio}"
+        except (OSError, AttributeError) as exc:
+            self.rt_applied = f"SCHED_FIFO {prio} refused: {exc}"
+
     def run(self) -> None:
+        self._apply_rt_priority()
         self._running = True
         sel = self._sel
         drive = self.drive
@@ -330,6 +344,12 @@ class Emulator:
                 while self._timers and self._timers[0][0] <= now:
                     _, _, fn = heapq.heappop(self._timers)
                     fn()
+                if drive.watchdog_due(now):
+                    # this process may have been descheduled: hear what is already on the
+                    # wire before the watchdog trips (a real drive's receiver never sleeps)
+                    for key, _ in sel.select(0):
+                        self._handle(key)
+                    now = time.monotonic()
                 drive.on_time(now)
                 self._sync(now)
 

@@ -303,3 +303,35 @@ def test_status_request_reads_count_and_beam(board_factory):
         assert ifm.position_m == pytest.approx(-42 * M_PER_COUNT)
     finally:
         ifm.close()
+
+
+def test_burst_of_late_answers_after_a_stall_never_leaves_the_driver_lagging(board_factory):
+    # the board stalls 0.7 s on trigger 2, then answers 2, 3, 4, 5 at once: trigger 5
+    # must get count 5 (by sequence number), not the oldest queued frame
+    board = board_factory([("good", 1), ("late", 2, 0.7), ("good", 3), ("good", 4), ("good", 5), ("good", 6)])
+    ifm = open_driver(board, bad_frame_tolerance=3, frame_timeout_s=0.2)
+    try:
+        assert ifm.sample() == FAULT_NONE
+        assert [ifm.sample() for _ in range(3)] == [FAULT_NONE] * 3     # three tolerated timeouts
+        assert ifm.position_m == pytest.approx(1 * M_PER_COUNT)
+        assert ifm.sample() == FAULT_NONE
+        assert ifm.position_m == pytest.approx(5 * M_PER_COUNT)
+        assert ifm.late_frames == 3
+        assert ifm.sample() == FAULT_NONE
+        assert ifm.position_m == pytest.approx(6 * M_PER_COUNT)
+    finally:
+        ifm.close()
+
+
+def test_deployment_hw_tables_parse_strictly():
+    from pathlib import Path
+
+    from drivers.axis import make_hw_axis
+    from hal.config import read_toml
+
+    root = Path(__file__).resolve().parents[1]
+    for name in ("hw-emulated.toml", "hw-stage-pc.toml"):
+        axis = make_hw_axis(read_toml(root / "config" / name)["hw"], where=name)
+        assert axis.interferometer.m_per_count == pytest.approx(M_PER_COUNT, rel=1e-12)
+        budget = axis.cfg.interferometer.frame_timeout_s + axis.cfg.amplifier.tpdo_deadline_s
+        assert budget < 400e-6

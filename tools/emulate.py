@@ -45,9 +45,14 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     emu.start()
+    for _ in range(100):
+        if emu.rt_applied != "not started":
+            break
+        threading.Event().wait(0.01)
     # one JSON line on stdout: what a test or a person needs to connect
     print(json.dumps({"event": "emulator_ready", **emu.endpoints(), "can_port": emu.can_port,
-                      "control_port": emu.control_port, "channel": cfg.can_channel, "node_id": cfg.node_id}),
+                      "control_port": emu.control_port, "channel": cfg.can_channel, "node_id": cfg.node_id,
+                      "scheduling": emu.rt_applied}),
           flush=True)
     try:
         while not done.wait(0.5):
