@@ -65,25 +65,36 @@ def run_ticks(ax, current_a, n, dt_s=0.002):
     return x
 
 
+def run_for(ax, current_a, duration_s):
+    """Ticks for a wall-clock duration (the plant runs in real time; ticks may be slow)."""
+    end = time.monotonic() + duration_s
+    x = None
+    while time.monotonic() < end:
+        x = ax.read()
+        ax.write(current_a)
+        time.sleep(0.002)
+    return x
+
+
 def test_configure_enable_and_the_stage_moves_the_right_way(emu, axis):
     assert axis.state == INACTIVE
     assert axis.interferometer.identity.startswith("NCTF-EMU")
     axis.enable()
     assert axis.state == ACTIVE
     x0 = run_ticks(axis, 0.0, 5)
-    x1 = run_ticks(axis, +1.0, 100)     # Kf i = 6.12 N >> static friction 0.42 N
+    x1 = run_for(axis, +0.3, 0.1)       # Kf i = 1.84 N > static friction 0.42 N: ~0.7 mm
     assert axis.fault_code == 0, axis.fault_detail
     assert x1 - x0 > 1e-6
     st = emu.status()
     assert st["drive_state"] == "operation enabled"
-    assert st["applied_current_a"] == pytest.approx(1.0)
+    assert st["applied_current_a"] == pytest.approx(0.3)
     # the driver's position is the plant's, to the count (the plant moved on since)
     assert abs(st["position_m"] - axis.read()) < 2e-3
     v_up = st["velocity_m_per_s"]
     assert v_up > 0
-    run_ticks(axis, -2.0, 100)
+    run_for(axis, -0.6, 0.2)
     assert emu.status()["velocity_m_per_s"] < 0
-    assert axis.amplifier.actual_current_a == pytest.approx(-2.0)
+    assert axis.amplifier.actual_current_a == pytest.approx(-0.6)
     axis.disable()
     time.sleep(0.05)
     assert emu.status()["applied_current_a"] == 0.0
@@ -206,7 +217,7 @@ def test_nctf_emulate_subprocess_end_to_end(tmp_path):
         try:
             ax.enable()
             x0 = run_ticks(ax, 0.0, 3)
-            x1 = run_ticks(ax, 1.5, 100)
+            x1 = run_for(ax, 0.5, 0.1)
             assert ax.fault_code == 0, ax.fault_detail
             assert x1 - x0 > 1e-6
             ctl = EmulatorControl("127.0.0.1", ready["control_port"])
