@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period-us", type=float, default=400.0, help="pacing period of the loop")
     parser.add_argument("--config", default=str(ROOT / "config" / "emulator.toml"), help="emulator config")
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON line too")
+    parser.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority for this process (0 = normal)")
 
 
 def _pct(sorted_s: list[float], q: float) -> float:
@@ -98,8 +99,17 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
 
 
 def run(args: argparse.Namespace) -> int:
+    sched = "normal scheduling"
+    if args.rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+            sched = f"SCHED_FIFO {args.rt_priority}"
+        except OSError as exc:
+            sched = f"SCHED_FIFO refused ({exc})"
     res = bench(args.ticks, args.period_us * 1e-6, args.config)
-    print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks at {res['period_s'] * 1e6:.0f} us")
+    res["scheduling"] = sched
+    print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks at "
+          f"{res['period_s'] * 1e6:.0f} us, driver process: {sched}, load average {os.getloadavg()[0]:.2f}")
     print(f"{'part':<44}{'median us':>10}{'p99 us':>10}{'max us':>10}")
     labels = {"read": "read(): trigger + frame over the pty", "write": "write(): RPDO1 + TPDO1 over socketcand",
               "total": "driver cost per tick"}
