@@ -239,6 +239,27 @@ def test_missing_tpdo1_tolerance(drive_factory):
         amp.close()
 
 
+def test_late_tpdo1_accepted_before_the_next_write_then_a_missing_one_faults(drive_factory):
+    # the stage-PC policy: wait 0 s in the tick, check the answer at the next write()
+    drive, ch = drive_factory(mute_after=2)
+    amp = started(ch, tpdo_deadline_s=0.0, tpdo_accept_late=True)
+    try:
+        amp.enable_sequence()
+        codes = []
+        for _ in range(4):
+            codes.append(amp.exchange(f.CW_ENABLE_OPERATION, 0.1))
+            n = len(drive.rpdos)
+            wait_for(lambda: len(drive.rpdos) >= n)
+            import time
+            time.sleep(0.05)           # the answer (if any) arrives between the ticks
+        # ticks 1, 2 answered late (fine); tick 3 never answered -> fault seen at tick 4
+        assert codes == [FAULT_NONE, FAULT_NONE, FAULT_NONE, FAULT_ACTUATOR]
+        assert "TPDO1" in amp.detail
+        assert drive.rpdos[-1] == (f.CW_SHUTDOWN, 0)     # tick 4 sent zero, not 0.1 A
+    finally:
+        amp.close()
+
+
 def test_drive_in_fault_at_start_up_is_refused_with_its_statusword(drive_factory):
     drive, ch = drive_factory(start_in_fault=True)
     amp = Amplifier(amp_cfg(ch))
