@@ -233,3 +233,19 @@ def test_nctf_emulate_subprocess_end_to_end(tmp_path):
     assert proc.returncode == 0, err
     assert "emulator_stopped" in out
     assert not link.exists()
+
+
+def test_socketcand_codec_matches_python_can():
+    import can
+    from can.interfaces.socketcand import socketcand as sc
+
+    from sim_backend.socketcand_server import format_frame, parse_send
+
+    msg = can.Message(arbitration_id=0x201, data=bytes([0x0F, 0x00, 0x40, 0x42, 0x0F, 0x00]), is_extended_id=False)
+    ascii_send = sc.convert_can_message_to_ascii_message(msg)          # what python-can sends us
+    assert parse_send(ascii_send.strip("<> ")) == (0x201, bytes(msg.data))
+    out = format_frame(0x181, f.pack_tpdo1(0x0237, 1_000_000, 123), 12.5).decode()
+    assert out == "< frame 181 12.500000 370240420F007B00 >"
+    back = sc.convert_ascii_message_to_can_message(out)                 # what python-can reads from us
+    assert back.arbitration_id == 0x181 and not back.is_extended_id
+    assert f.unpack_tpdo1(back.data) == (0x0237, 1_000_000, 123)
