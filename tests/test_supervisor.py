@@ -161,3 +161,15 @@ def test_overruns_spread_beyond_the_window_do_not_fault():
     h.ticks(250)
     st = h.cmd("status")["result"]
     assert st["overruns"] == 5 and st["state"] == "active"
+
+
+def test_overrun_summary_at_most_once_a_second():
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"overrun_fault_count": 100, "overrun_window_s": 1.0})
+    for w in range(20, 2020, 100):        # 20 overruns within the first second of ticks
+        clock.add_lateness(w, 0.5e-3)
+    clock.add_lateness(4000, 0.5e-3)      # one more in the third second
+    h.ticks(3 * 2500)
+    summaries = [e for e in h.log_events() if e["event"] == "overruns"]
+    assert [s["count"] for s in summaries] == [20, 1]
+    assert summaries[0]["skipped_ticks"] == 20 and summaries[1]["total"] == 21
