@@ -36,13 +36,13 @@ class ControlLoop:
     # -- outside the tick ----------------------------------------------------------
     def enable(self) -> None:
         """Hold the present position and energise: no jump in reference or current."""
-        self.reference.hold(self.x_m)
+        self.reference.reset(self.x_m)
         self.law.reset(self.x_m, self.x_m)
         self.axis.enable()
 
     def disable(self) -> None:
         self.axis.disable()
-        self.reference.hold(self.x_m)
+        self.reference.reset(self.x_m)
 
     def set_law(self, law: Law) -> None:
         law.reset(self.reference.last_m, self.x_m)
@@ -54,9 +54,12 @@ class ControlLoop:
         t_s = k * self.period_s
         axis = self.axis
         x = axis.read()
-        xr = self.reference.next(t_s)
+        ref = self.reference
+        xr = ref.next(t_s)
         law = self.law
         if axis.state == ACTIVE and axis.fault_code == FAULT_NONE:
+            if ref.jump_m != 0.0:
+                law.reference_jump(ref.jump_m)   # a step input is not differentiated
             i = law.step(xr, x)
         else:
             i = 0.0

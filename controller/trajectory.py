@@ -23,6 +23,10 @@ class Segment:
     def done(self, t_s: float) -> bool:
         return False
 
+    def jumps_at(self, t_s: float) -> bool:
+        """True on the sample where the segment itself is discontinuous."""
+        return False
+
 
 class Hold(Segment):
     def __init__(self, position_m: float) -> None:
@@ -43,11 +47,19 @@ class Step(Segment):
         self.final_m = float(target_m)
         self.t0_s = float(t0_s)
 
+        self._jumped = False
+
     def sample(self, t_s: float) -> float:
         return self.final_m if t_s >= self.t0_s else self.start_m
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t0_s
+
+    def jumps_at(self, t_s: float) -> bool:
+        if self._jumped or t_s < self.t0_s:
+            return False
+        self._jumped = True
+        return True
 
 
 class Sine(Segment):
@@ -135,19 +147,42 @@ class Buffered(Segment):
 
 
 class Reference:
-    """The loop's setpoint generator: the active segment, swapped between ticks."""
+    """The loop's setpoint generator: the active segment, swapped between ticks.
+
+    `jump_m` is the size of a deliberate discontinuity of xr at this tick (a step
+    input, or a switch to a segment that starts elsewhere), 0.0 otherwise; the loop
+    passes it to the law so that the jump is not differentiated."""
 
     def __init__(self, position_m: float = 0.0) -> None:
         self.segment: Segment = Hold(position_m)
         self.last_m = float(position_m)
+        self.jump_m = 0.0
+        self._pending_jump = False
 
     def set(self, segment: Segment) -> None:
         self.segment = segment
+        self._pending_jump = True    # the first sample of a new segment may jump
 
     def hold(self, position_m: float | None = None) -> None:
-        self.segment = Hold(self.last_m if position_m is None else position_m)
+        self.set(Hold(self.last_m if position_m is None else position_m))
+
+    def reset(self, position_m: float) -> None:
+        """Hold `position_m` as if it had always been the reference (no jump): on
+        enable, when the law starts from rest at the measured position."""
+        self.segment = Hold(position_m)
+        self.last_m = float(position_m)
+        self.jump_m = 0.0
+        self._pending_jump = False
 
     def next(self, t_s: float) -> float:
-        xr = self.segment.sample(t_s)
+        seg = self.segment
+        xr = seg.sample(t_s)
+        jump = 0.0
+        if self._pending_jump:
+            self._pending_jump = False
+            jump = xr - self.last_m
+        if seg.jumps_at(t_s):
+            jump = xr - self.last_m
+        self.jump_m = jump
         self.last_m = xr
         return xr

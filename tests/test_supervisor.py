@@ -73,7 +73,9 @@ def test_following_error_fault():
 
 
 def test_current_fault_and_clamp():
-    h = started(limits={"current_clamp_a": 2.0, "current_fault_a": 1.5, "current_fault_ticks": 20})
+    # PDDO-B asks for Kp e = 25 A on a 1 mm step (the NCTF laws ask for < 1 A: bumpless step)
+    h = started(loop={"controller": "pddo-b"},
+                limits={"current_clamp_a": 2.0, "current_fault_a": 1.5, "current_fault_ticks": 20})
     h.cmd("step", target=1e-3)
     tr = tick_until_fault(h)
     i = tr["i"]
@@ -85,7 +87,7 @@ def test_current_fault_and_clamp():
 
 
 def test_clamp_without_fault():
-    h = started(limits={"current_clamp_a": 1.0, "current_fault_a": 6.0})
+    h = started(loop={"controller": "pddo-b"}, limits={"current_clamp_a": 1.0, "current_fault_a": 6.0})
     h.cmd("step", target=1e-3)
     h.ticks(500)
     i = h.trace()["i"]

@@ -29,6 +29,13 @@ class Law(ABC):
         bumplessly from error `xr_m - x_m` at rest. Called on enable and on a law
         switch; not tick-safe."""
 
+    def reference_jump(self, delta_m: float) -> None:
+        """The reference jumps by `delta_m` at this tick (a step input). Laws whose
+        derivative acts on e = xr - x move their filter memory with the jump so that a
+        discontinuous reference is not differentiated: e' stays the error rate of the
+        motion (-x' for a step), as on the paper's phase plane (Fig. 4a/4b, where the
+        trajectories start at (e0, 0)). Called by the loop before step(); tick-safe."""
+
     @abstractmethod
     def step(self, xr_m: float, x_m: float) -> float:
         """One period: reference and measured position [m] -> current command [A],

@@ -35,6 +35,11 @@ class FilteredDerivative:
         self._v_prev = float(v0)
         self._y_prev = 0.0
 
+    def shift_input(self, delta: float) -> None:
+        """The input jumps by `delta` by definition (a step reference), not by motion:
+        move the memory with it so that the jump is not differentiated (no kick)."""
+        self._v_prev += delta
+
     def step(self, v: float) -> float:
         y = self._a * self._y_prev + self._b * (v - self._v_prev)
         self._v_prev = v

@@ -54,6 +54,9 @@ class NctfLaw(Law):
         self.e_m = e
         self.de_m_per_s = self.dde_m_per_s2 = 0.0
 
+    def reference_jump(self, delta_m: float) -> None:
+        self._d1.shift_input(delta_m)            # e jumps, e' and e'' do not
+
     def step(self, xr_m: float, x_m: float) -> float:
         e = xr_m - x_m
         de = self._d1.step(e)                    # e'  = D{e}   (eq. 3)

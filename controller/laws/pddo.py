@@ -78,6 +78,9 @@ class PddoLaw(Law):
         self._i_prev = 0.0
         self.u_p1 = self.u_p2 = self.integral = 0.0
 
+    def reference_jump(self, delta_m: float) -> None:
+        self._d.shift_input(delta_m)
+
     def step(self, xr_m: float, x_m: float) -> float:
         e = xr_m - x_m
         i_pd = self._kp * e + self._kd * self._d.step(e)                       # Kp e + Kd e'

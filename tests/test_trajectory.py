@@ -1,0 +1,88 @@
+"""Reference generators and bumpless reference steps (no derivative kick)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controller.design_data import load_design
+from controller.laws.filters import FilteredDerivative
+from controller.laws.pddo import load_pddo_all
+from controller.laws.registry import make_law
+from controller.trajectory import Buffered, Move, Reference, Sine, Step
+
+T = 400e-6
+
+
+def test_step_reports_its_jump_once():
+    ref = Reference(0.0)
+    ref.set(Step(0.0, 1e-3, 2 * T))
+    seen = []
+    for k in range(5):
+        xr = ref.next(k * T)
+        seen.append((xr, ref.jump_m))
+    assert seen == [(0.0, 0.0), (0.0, 0.0), (1e-3, 1e-3), (1e-3, 0.0), (1e-3, 0.0)]
+
+
+def test_reset_is_not_a_jump_but_hold_elsewhere_is():
+    ref = Reference(0.0)
+    ref.reset(5e-3)
+    assert ref.next(0.0) == 5e-3 and ref.jump_m == 0.0
+    ref.hold(4e-3)
+    assert ref.next(T) == 4e-3 and ref.jump_m == pytest.approx(-1e-3)
+    assert ref.next(2 * T) == 4e-3 and ref.jump_m == 0.0
+
+
+def test_continuous_segments_do_not_jump():
+    ref = Reference(0.0)
+    ref.set(Sine(0.0, 1e-3, 1.0, 0.0))
+    ref.next(0.0)
+    ref.set(Move(ref.last_m, 1e-3, 0.01, 0.1, T))
+    jumps = [(ref.next(k * T), ref.jump_m)[1] for k in range(1, 2000)]
+    assert max(abs(j) for j in jumps) == 0.0
+
+
+def test_move_profile_limits():
+    m = Move(0.0, 2e-3, 10e-3, 0.2, 0.0)
+    ts = [k * T for k in range(int((m.duration_s + 0.1) / T))]
+    xs = [m.sample(t) for t in ts]
+    v = [(b - a) / T for a, b in zip(xs, xs[1:])]
+    assert max(v) <= 10e-3 * (1 + 1e-9)
+    assert xs[-1] == 2e-3 and xs[0] == 0.0
+    a = [(b - a_) / T for a_, b in zip(v, v[1:])]
+    assert max(abs(x) for x in a) <= 0.2 * 1.01
+    tri = Move(0.0, 1e-5, 10e-3, 0.2, 0.0)       # too short to reach v_max: triangular
+    assert tri.duration_s == pytest.approx(2 * math.sqrt(1e-5 / 0.2))
+
+
+def test_buffered_interpolates_then_holds():
+    b = Buffered([0.0, 1e-6, 3e-6], 1e-3, 0.0)
+    assert b.sample(0.5e-3) == pytest.approx(0.5e-6)
+    assert b.sample(1.5e-3) == pytest.approx(2e-6)
+    assert b.sample(10.0) == 3e-6 and b.done(2e-3)
+
+
+def test_filter_shift_suppresses_the_kick():
+    d = FilteredDerivative(T, 1 / 220)
+    d.reset(0.0)
+    d.shift_input(1e-3)          # e jumps by 1 mm by definition
+    assert d.step(1e-3) == 0.0   # no kick: e' = 0 at rest
+    assert d.step(1e-3 - 1e-6) == pytest.approx(-1e-6 / (T + 1 / 220))
+
+
+@pytest.mark.parametrize("name", ["ar-cm", "cm", "pddo-a", "pddo-b"])
+def test_laws_see_a_reference_step_without_kick(name):
+    law = make_law(name, design=load_design("config/design/sim-default.toml"), pddo=load_pddo_all(),
+                   period_s=T, current_limit_a=6.0)
+    law.reset(0.0, 0.0)
+    law.reference_jump(5e-6)
+    i = law.step(5e-6, 0.0)
+    # without the derivative: NCTF Kp h(e) + Ki T h(e) (the line part); PDDO Kp e
+    if name in ("ar-cm", "cm"):
+        d = law.design
+        assert 5e-6 < d.nct_e_m[1]                 # on the NCT's line part
+        up = d.beta_1_per_s * 5e-6
+        assert i == pytest.approx(d.kp_a_s_per_m * up + d.ki_a_per_m * T * up, rel=1e-9)
+    else:
+        assert i == pytest.approx(law.params.kp_a_per_m * 5e-6, rel=1e-9)
