@@ -1,0 +1,58 @@
+"""The tick allocates nothing that outlives it and nothing that grows: the loop of the
+service (sim backend + AR-CM + supervisor + recorder) under the virtual clock, checked
+with the interpreter's own allocation counters (a leak or a per-tick container that is
+kept would show; transient floats come from the float free list)."""
+
+from __future__ import annotations
+
+import gc
+import sys
+import tracemalloc
+
+from controller.design_data import load_design
+from controller.laws.pddo import load_pddo_all
+from controller.laws.registry import make_law
+from controller.loop import ControlLoop
+from controller.recorder import Recorder
+from controller.supervisor import Limits, Supervisor
+from controller.trajectory import Reference, Sine
+from hal.registry import make_axis
+from sim_backend.params import StageParams
+
+T = 400e-6
+
+
+def build(law_name: str):
+    axis = make_axis("sim", {}, params=StageParams(sensor_noise_m=1e-9), seed=1)
+    axis.configure(T)
+    law = make_law(law_name, design=load_design("config/design/sim-default.toml"), pddo=load_pddo_all(),
+                   period_s=T, current_limit_a=6.0)
+    rec = Recorder(2500)            # a ring, as in the service: wraps many times below
+    ref = Reference(0.0)
+    loop = ControlLoop(axis, law, ref, Supervisor(axis, Limits()), rec, T)
+    loop.enable()
+    ref.set(Sine(0.0, 1e-3, 1.0, 0.0))
+    return loop
+
+
+def test_tick_allocates_nothing_that_stays():
+    for name in ("ar-cm", "pddo-b"):
+        loop = build(name)
+        for k in range(3000):          # warm up: every code path taken, ring wrapped
+            loop.tick(k)
+        gc.collect()
+        gc.disable()
+        try:
+            blocks0 = sys.getallocatedblocks()
+            tracemalloc.start()
+            base, _ = tracemalloc.get_traced_memory()
+            for k in range(3000, 13000):
+                loop.tick(k)
+            current, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            blocks1 = sys.getallocatedblocks()
+        finally:
+            gc.enable()
+        assert current - base < 1024, f"{name}: {current - base} B kept after 10000 ticks"
+        assert peak - base < 4096, f"{name}: transient peak {peak - base} B"
+        assert blocks1 - blocks0 < 64, f"{name}: {blocks1 - blocks0} blocks kept"
