@@ -282,6 +282,12 @@ class Service:
             result = {"xr": ref.last_m}
         elif cmd == "step":
             self._need_active(cmd)
+            jump = abs(a["target"] - loop.x_m)
+            fe = self.cfg.limits.following_error_m
+            if jump >= fe:   # the supervisor would trip on the step's first tick
+                raise P.ProtocolError(P.OUT_OF_RANGE, f"a step of {jump * 1e3:.3f} mm from the present position "
+                                                      f"exceeds the following-error limit {fe * 1e3:.3f} mm; "
+                                                      f"use move, or raise [limits] following_error_m")
             ref.set(Step(ref.last_m, a["target"], t_next))
             result = {"t0": t_next, "k0": loop.k + 1}
         elif cmd == "move":

@@ -66,9 +66,12 @@ def started(**sections):
 def test_following_error_fault():
     h = started(limits={"following_error_m": 0.1e-3})
     h.ticks(10)
-    assert h.cmd("step", target=0.5e-3)["ok"]
+    # a step beyond the limit is refused up front, and changes nothing
+    assert h.cmd("step", target=0.5e-3)["error"]["code"] == P.OUT_OF_RANGE
+    assert h.svc.state == "active"
+    h.svc.axis.stage.position_m += 0.2e-3     # the table is pushed away from the held reference
     tr = tick_until_fault(h)
-    assert tr["xr"][-1] == 0.5e-3 and tr["flags"][-2] & FLAG_ACTIVE   # tripped on the step's first tick
+    assert abs(tr["xr"][-1] - tr["x"][-1]) > 0.1e-3 and tr["flags"][-2] & FLAG_ACTIVE
     stays_latched_until_reset(h, "following_error")
 
 
