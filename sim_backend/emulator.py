@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers import cia402_framing as cf
 from hal.config import from_mapping, read_toml, rng
 from hal.errors import ConfigError, NctfError
 from sim_backend.devices import Cia402Drive, Faults, InterferometerBoard
@@ -88,6 +89,8 @@ class Emulator:
                                  rpdo_timeout_s=cfg.rpdo_timeout_s, overcurrent_trip_a=cfg.overcurrent_trip_a,
                                  heartbeat_period_s=cfg.heartbeat_period_s)
         self._can_clients: list[SocketcandClient] = []
+        self._rpdo_cob = cf.RPDO1_BASE + cfg.node_id
+        self.last_rpdo: tuple[int, int] | None = None      # (controlword, target uA) of the last RPDO1 heard
         self._ctl_clients: dict[socket.socket, str] = {}
         self._thread: threading.Thread | None = None
         self._running = False
@@ -169,6 +172,9 @@ class Emulator:
     # -- inputs --------------------------------------------------------------------------------------
     def _on_can_frame(self, client: SocketcandClient, cob: int, data: bytes) -> None:
         self._bus_out(cob, data, sender=client)        # other listeners on the bus see it too
+        if cob == self._rpdo_cob and len(data) >= 6:
+            # what the host last commanded (for tests in another process): controlword, uA
+            self.last_rpdo = cf.unpack_rpdo1(data)
         self.drive.on_frame(cob, data, time.monotonic())
 
     def _handle(self, key: selectors.SelectorKey) -> None:
@@ -297,6 +303,8 @@ class Emulator:
                 "applied_current_a": p.applied_current_a, "time_s": p.time_s,
                 "drive_state": d.state, "statusword": d.statusword(), "nmt_state": d.nmt_state,
                 "fault_code": d.fault_code, "rpdo_count": d.rpdo_count, "tpdo_count": d.tpdo_count,
+                "last_rpdo_controlword": None if self.last_rpdo is None else self.last_rpdo[0],
+                "last_rpdo_current_a": None if self.last_rpdo is None else self.last_rpdo[1] * 1e-6,
                 "triggers": self.board.triggers, "frames_sent": self.board.frames_sent,
                 "can_clients": len(self._can_clients), "faults": dataclasses.asdict(self.faults),
             }
