@@ -63,10 +63,15 @@ class ControlLoop:
             i = law.step(xr, x)
         else:
             i = 0.0
-        i = self.supervisor.check(xr, x, i)
+        sup = self.supervisor
+        i = sup.check(xr, x, i)
         axis.write(i)
+        if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
+            # the actuator reported a fault in this write (EMCY, fault statusword,
+            # missing TPDO1): make it safe in this same tick, not the next
+            sup.trip(axis.fault_code, axis.fault_detail)
         flags = FLAG_ACTIVE if axis.state == ACTIVE else 0
-        code = self.supervisor.fault_code
+        code = sup.fault_code
         if code != FAULT_NONE:
             flags |= FLAG_FAULT | (code << 8)
         self.recorder.record(k, t_s, xr, x, i, law.u_p1, law.u_p2, law.integral, late_s, compute_s, flags)

@@ -316,12 +316,13 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
         wait_for(lambda: col.last_k() >= k_now + 25, 10, "telemetry after the actuator fault")
         tr = col.trace()
         new_fault = np.nonzero(((tr["flags"] & FLAG_FAULT) != 0) & (tr["k"] > k_en))[0]
-        later = tr["k"] >= tr["k"][new_fault[0]]
-        # between the last active tick and the first fault tick at most the one tick whose write()
-        # heard the fault (its RPDO1 was already sent; the drive, in fault, applied nothing)
+        # the fault is heard in a write() (TPDO1 statusword / EMCY): that tick is flagged as the
+        # fault tick (the loop trips the supervisor in the same tick) and records the command its
+        # RPDO1 had already carried to the drive, which, in fault, applied nothing; zero after it
         j = int(new_fault[0])
         last_active = int(np.nonzero((tr["flags"][:j] & FLAG_ACTIVE) != 0)[0][-1])
-        assert j - last_active <= 2, (tr["i"][last_active:j + 1], tr["flags"][last_active:j + 1])
+        assert j - last_active == 1, (tr["i"][last_active:j + 1], tr["flags"][last_active:j + 1])
+        later = tr["k"] > tr["k"][j]
         assert np.all(tr["i"][later] == 0.0)
         assert np.all((tr["flags"][later] >> 8) & 0xFF == FAULT_ACTUATOR)
         with pytest.raises(ServiceError) as ei:              # the drive stays in fault while the cause persists
