@@ -1,6 +1,11 @@
 """`nctf design`: the paper's design procedure (section 3.2) on a backend: the open-loop
 experiment, the NCT, the delta-block, Td, lambda and the PI gains, written as a design
-file that the controller config points to; plus the Fig. 3a drawing."""
+file that the controller config points to; plus the Fig. 3a drawing.
+
+Without --config the experiment runs on the in-process `sim` stage under the virtual
+clock. With --config (a deployment file: config/stage-pc.toml, config/emulated.toml,
+config/sim.toml) it runs on that deployment's backend, built as the service builds it,
+under the real-time clock at the deployment's period (controller.open_loop_rt)."""
 
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ import numpy as np
 from controller.design_data import save_design
 from controller import design_procedure as dp
 from hal import config as cfg
-from hal.errors import DesignError
+from hal.errors import DesignError, NctfError
 from hal.registry import make_axis
 from sim_backend.params import StageParams
 
@@ -24,7 +29,11 @@ DEFAULT_OUT = "config/design/sim-default.toml"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage", default=None, help="TOML file with a [stage] table (default: the built-in emulated stage)")
-    p.add_argument("--backend", default="sim", help="HAL backend (only 'sim' runs under the virtual clock)")
+    p.add_argument("--config", default=None,
+                   help="deployment TOML: run the experiment on its backend (hw or sim) under the real-time clock "
+                        "at its [loop] period_s, with its [limits]; without it: the sim stage, virtual clock")
+    p.add_argument("--backend", default=None,
+                   help="HAL backend: 'sim' without --config; with --config it must match the file's (default: the file's)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"design file to write (default {DEFAULT_OUT})")
     p.add_argument("--figure", default="docs/figures/design-nct.png", help="PNG of the NCT and delta-block (Fig. 3a)")
     p.add_argument("--beta", type=float, default=110.0, help="NCT slope near the origin [1/s] (paper: 110)")
@@ -35,29 +44,93 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--current", type=float, default=2.0, help="open-loop pulse current [A]")
     p.add_argument("--travel-limit", type=float, default=20e-3, help="refuse an experiment predicted beyond +- this [m]")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--period", type=float, default=400e-6)
+    p.add_argument("--period", type=float, default=400e-6, help="sim path only; with --config: [loop] period_s")
+    p.add_argument("--delay-periods", type=int, default=None,
+                   help="read->apply delay of the current in the record, in periods (eq. 3); default: the [stage] "
+                        "delay_periods on sim, 1 on hw")
+    p.add_argument("--max-overrun-fraction", type=float, default=0.03,
+                   help="with --config: refuse to build a design if more than this share of ticks overran")
+
+
+def _source() -> str:
+    source = "nctf design " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["design"] else "nctf design"
+    return source + f" ({datetime.date.today().isoformat()})"
+
+
+def run_design_rt(args: argparse.Namespace) -> tuple:
+    """The experiment on the deployment's backend under the real-time clock."""
+    from controller import deploy_config
+    from controller.open_loop_rt import StopRequest, experiment_limits, measure_position, run_open_loop_rt
+    from controller.rt import RtClock
+    from controller.service import build_axis
+
+    dep = deploy_config.load(args.config)
+    backend = dep.loop.backend
+    if args.backend not in (None, backend):
+        raise DesignError(f"--backend {args.backend} contradicts {args.config} [loop] backend = {backend!r}")
+    # nominal parameters for the pulse: a --stage file, else the deployment's [stage] (sim: the stage
+    # itself; hw: StageParams defaults = Table 1, unless the file has a [stage] table)
+    stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else dep.stage
+    period_s = dep.loop.period_s
+    if args.delay_periods is not None:
+        delay = args.delay_periods
+    else:
+        delay = int(round(dep.stage.delay_periods)) if backend == "sim" else 1
+    if abs(args.current) > dep.limits.current_clamp_a:
+        raise DesignError(f"open-loop experiment refused: pulse {args.current:g} A exceeds the deployment's "
+                          f"current clamp {dep.limits.current_clamp_a:g} A ([limits] current_clamp_a)")
+    limits = experiment_limits(dep.limits, args.travel_limit)
+    axis = build_axis(dep)
+    with StopRequest() as stop:
+        axis.configure(period_s)
+        try:
+            start_m = measure_position(axis, period_s)
+            plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
+                                 viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
+                                 peak_speed_m_per_s=args.peak_speed, current_a=args.current,
+                                 start_m=start_m, travel_limit_m=limits.soft_travel_m)
+            if stop.requested:
+                raise DesignError(f"interrupted by {stop.reason} before the experiment")
+            print(f"nctf design: open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms from "
+                  f"{start_m * 1e3:.3f} mm on the {backend} backend ({dep.path}), record {plan.record_s:.2f} s at "
+                  f"{period_s * 1e6:.0f} us", file=sys.stderr, flush=True)
+            rec = run_open_loop_rt(axis, plan, period_s, limits, clock=RtClock(dep.rt.spin_s), delay_periods=delay,
+                                   rt=dep.rt, overrun_fault_count=dep.rt.overrun_fault_count,
+                                   overrun_window_s=dep.rt.overrun_window_s,
+                                   max_overrun_fraction=args.max_overrun_fraction, start_m=start_m, stop=stop)
+        finally:
+            axis.close()
+    design, info = dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a, beta_1_per_s=args.beta, n=args.n,
+                                         zeta=args.zeta, wn_rad_per_s=args.wn, source=_source())
+    info["backend"] = backend
+    info["rt"] = rec
+    info["delay_periods"] = delay
+    info["config"] = str(args.config)
+    return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
 
 def run_design(args: argparse.Namespace) -> tuple:
+    if getattr(args, "config", None):
+        return run_design_rt(args)
     stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
-    if args.backend != "sim":
-        raise DesignError("the design experiment runs on the 'sim' backend under the virtual clock; "
-                          "on hardware record the pulse with the service and use design_from_record")
+    if args.backend not in (None, "sim"):
+        raise DesignError("without --config the design experiment runs on the 'sim' backend under the virtual "
+                          "clock; for hardware give the deployment file: nctf design --config config/stage-pc.toml")
     plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
                          viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
                          peak_speed_m_per_s=args.peak_speed, current_a=args.current,
                          start_m=stage.initial_position_m, travel_limit_m=args.travel_limit)
     axis = make_axis("sim", {}, params=stage, seed=args.seed)
     axis.configure(args.period)
+    delay = int(round(stage.delay_periods)) if getattr(args, "delay_periods", None) is None else args.delay_periods
     try:
         t, x, i_applied = dp.open_loop_experiment(axis, plan, args.period, travel_limit_m=args.travel_limit,
-                                                  delay_periods=int(round(stage.delay_periods)))
+                                                  delay_periods=delay)
     finally:
         axis.close()
-    source = "nctf design " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["design"] else "nctf design"
-    source += f" ({datetime.date.today().isoformat()})"
     design, info = dp.design_from_record(t, x, i_applied, beta_1_per_s=args.beta, n=args.n, zeta=args.zeta,
-                                         wn_rad_per_s=args.wn, source=source)
+                                         wn_rad_per_s=args.wn, source=_source())
+    info["backend"] = "sim"
     return design, info, plan, (t, x, i_applied)
 
 
@@ -96,17 +169,32 @@ def draw(design, info, path: str | Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from controller.open_loop_rt import ExperimentAborted
     try:
         design, info, plan, _ = run_design(args)
-    except DesignError as exc:
+    except ExperimentAborted as exc:      # a fault, a signal: the amplifier is already disabled
+        print(f"nctf design: {exc}", file=sys.stderr)
+        return 3
+    except DesignError as exc:            # refused (travel, overruns, clamp) or the record does not fit
         print(f"nctf design: {exc}", file=sys.stderr)
         return 2
+    except NctfError as exc:              # config or device errors at start-up
+        print(f"nctf design: {exc}", file=sys.stderr)
+        return 1
     ident = info["identified"]
-    header = (f"NCTF design produced by the paper's procedure (section 3.2) on the {args.backend} backend.\n"
+    header = (f"NCTF design produced by the paper's procedure (section 3.2) on the {info['backend']} backend.\n"
               f"Regenerate with: {design.source}\n"
               f"open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms; identified K = "
               f"{ident.gain_m_per_s2_per_a:.4f} m/s^2/A, alpha = {ident.alpha_1_per_s:.3f} 1/s, "
               f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um")
+    rec = info.get("rt")
+    if rec is not None:
+        applied = ", ".join(r["step"] for r in rec.rt_report if r["applied"]) or "none"
+        header += (f"\nreal-time run from {info['config']} at {rec.t_s[1] * 1e6:.0f} us: start {rec.start_m * 1e3:.4f} mm, "
+                   f"{rec.ticks} ticks, {rec.overruns} overruns ({rec.skipped_ticks} ticks skipped, "
+                   f"{100 * rec.overrun_fraction:.2f} %), max lateness {rec.late_max_s * 1e6:.0f} us; "
+                   f"applied current = command delayed {info['delay_periods']} period(s) (eq. 3); "
+                   f"real-time set-up applied: {applied}")
     save_design(design, args.out, header=header)
     if args.figure:
         draw(design, info, args.figure)

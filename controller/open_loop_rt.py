@@ -1,0 +1,238 @@
+"""Step I of the design procedure (section 3.2) on a deployment's own backend: the
+open-loop current pulse under the real-time clock (absolute deadlines t0 + k T), with
+the deployment's supervisor checking every tick, recorded for design_from_record.
+
+The loop per tick: wait for deadline k, read x, supervisor check (soft travel, current
+clamp, sensor/actuator faults; no following error, the pulse has no reference), write
+the pulse current. Lists are preallocated; nothing per tick but arithmetic and device
+I/O. The applied current of the record is the written command delayed by
+`delay_periods` (the z^-1 of eq. 3). Overruns follow the service's policy (skip missed
+periods, never burst); the samples of skipped ticks are filled by interpolation after
+the run, and a record with more than `max_overrun_fraction` of its ticks skipped is
+refused (its timing would be distorted).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import dataclasses
+import gc
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from controller.design_procedure import PulsePlan
+from controller.rt import RtClock, VirtualClock, setup_realtime, undo_realtime
+from controller.supervisor import Limits, Supervisor
+from hal.errors import FAULT_NAMES, FAULT_NONE, DesignError
+from hal.interfaces import Axis
+
+
+class ExperimentAborted(DesignError):
+    """The open-loop experiment stopped before the end of its record (a fault, a
+    signal, an exception); the amplifier is disabled and no design is built.
+    `fault` is the fault name (hal.errors.FAULT_NAMES) or the signal name."""
+
+    def __init__(self, message: str, fault: str) -> None:
+        super().__init__(message)
+        self.fault = fault
+
+
+@dataclass
+class RtRecord:
+    """The recorded experiment: t [s] (= k T at the deadlines), x [m], the applied
+    current [A] (eq. 3 delay) and the command written [A]; timing accounting."""
+    t_s: np.ndarray
+    x_m: np.ndarray
+    applied_a: np.ndarray
+    command_a: np.ndarray
+    ticks: int                   # deadlines in the record
+    ticks_run: int               # ticks actually run (the others were skipped)
+    overruns: int                # wake-ups at or after the next deadline
+    skipped_ticks: int           # deadlines skipped by those overruns
+    late_max_s: float            # largest lateness of a tick that ran
+    start_m: float
+    rt_report: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def overrun_fraction(self) -> float:
+        return self.skipped_ticks / self.ticks if self.ticks else 0.0
+
+
+def experiment_limits(limits: Limits, travel_limit_m: float) -> Limits:
+    """The deployment's limits for an open-loop pulse: soft travel (the tighter of the
+    deployment's and the design's travel limit) and current clamp/fault as configured;
+    the following-error check is disabled (there is no reference to follow: the
+    runner passes xr = x, and the limit is set to infinity so no value can trip it)."""
+    return dataclasses.replace(limits, following_error_m=math.inf,
+                               soft_travel_m=min(limits.soft_travel_m, travel_limit_m))
+
+
+class StopRequest:
+    """SIGINT/SIGTERM request a stop (the loop checks the flag every tick); the
+    previous handlers come back on exit. Only in the main thread (else a no-op)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.reason = ""
+        self._old: dict[int, Any] = {}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        self.requested = True
+        self.reason = signal.Signals(signum).name
+
+    def __enter__(self) -> "StopRequest":
+        try:
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._on_signal)
+        except ValueError:       # not the main thread
+            pass
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+
+def measure_position(axis: Axis, period_s: float, n: int = 25) -> float:
+    """The table's position before the experiment (axis configured, inactive): the
+    median of n samples one period apart (zero current written meanwhile). Raises
+    DesignError on a sensor fault."""
+    xs = []
+    for _ in range(n):
+        xs.append(axis.read())
+        axis.write(0.0)
+        if axis.fault_code != FAULT_NONE:
+            raise ExperimentAborted(f"{axis.name}: {FAULT_NAMES.get(axis.fault_code, axis.fault_code)} fault "
+                                    f"before the experiment: {axis.fault_detail}",
+                                    FAULT_NAMES.get(axis.fault_code, str(axis.fault_code)))
+        time.sleep(period_s)
+    xs.sort()
+    return float(xs[len(xs) // 2])
+
+
+def _munlockall() -> None:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.munlockall()
+    except OSError:
+        pass
+
+
+def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, *,
+                     clock: RtClock | VirtualClock | None = None, delay_periods: int = 1,
+                     rt: Any = None, overrun_fault_count: int = 20, overrun_window_s: float = 1.0,
+                     max_overrun_fraction: float = 0.03, start_m: float = 0.0,
+                     stop: StopRequest | None = None) -> RtRecord:
+    """Run the designed pulse on `axis` (configured, inactive) under `clock` (default
+    RtClock) at `period_s`. `limits` are the supervisor's (see experiment_limits); `rt`
+    is a controller.deploy_config.RtSection for the best-effort real-time set-up (None:
+    none), undone afterwards. The amplifier is disabled with zero current on every
+    exit. Raises ExperimentAborted on a fault or a stop request, DesignError if more
+    than max_overrun_fraction of the ticks were skipped."""
+    clock = clock if clock is not None else RtClock()
+    stop = stop if stop is not None else StopRequest()
+    n = int(round(plan.record_s / period_s))
+    n_pulse = int(round(plan.duration_s / period_s))
+    pulse_a = float(plan.current_a)
+    nan = math.nan
+    x = [nan] * n                 # preallocated: the tick only stores floats
+    cmd = [0.0] * n
+    sup = Supervisor(axis, limits, overrun_fault_count, overrun_window_s)
+    T = int(round(period_s * 1e9))
+    wait = clock.wait_until
+    now_ns = clock.now_ns
+    read, write = axis.read, axis.write
+    check, note_overrun, trip = sup.check, sup.note_overrun, sup.trip
+    overruns = skipped = ran = 0
+    late_max = 0
+    last_i = 0.0
+    rt_report: list[dict[str, Any]] = []
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    aborted = ""
+    try:
+        if rt is not None:
+            rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze)
+        axis.enable()
+        t0 = now_ns() + T
+        k = 0
+        while k < n:
+            if stop.requested:
+                aborted = stop.reason
+                break
+            deadline = t0 + k * T
+            now = wait(deadline)
+            if now - deadline >= T:            # the whole period has passed: skip, do not burst
+                k_run = (now - t0) // T
+                overruns += 1
+                skipped += k_run - k
+                note_overrun(k_run * period_s)
+                j = k
+                while j < k_run and j < n:     # the drive holds the last command meanwhile
+                    cmd[j] = last_i
+                    j += 1
+                k = k_run
+                if k >= n:
+                    break
+                deadline = t0 + k * T
+            late = now - deadline
+            if late > late_max:
+                late_max = late
+            xk = read()
+            i = check(xk, xk, pulse_a if k < n_pulse else 0.0)   # xr = x: no following error
+            write(i)
+            if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
+                trip(axis.fault_code, axis.fault_detail)           # heard in write(): same tick
+            x[k] = xk
+            cmd[k] = i
+            last_i = i
+            ran += 1
+            if sup.fault_code != FAULT_NONE:
+                break
+            k += 1
+    finally:
+        axis.disable()
+        if rt is not None:
+            undo_realtime()
+            gc.unfreeze()
+            _munlockall()
+            if affinity is not None:
+                try:
+                    os.sched_setaffinity(0, affinity)
+                except OSError:
+                    pass
+    code = sup.fault_code if sup.fault_code != FAULT_NONE else axis.fault_code
+    if code != FAULT_NONE:
+        name = FAULT_NAMES.get(code, str(code))
+        detail = sup.fault_detail or axis.fault_detail
+        raise ExperimentAborted(f"open-loop experiment aborted by a {name!r} fault ({detail}) after "
+                                f"{ran} of {n} ticks; amplifier disabled, no design written", name)
+    if aborted:
+        raise ExperimentAborted(f"open-loop experiment interrupted by {aborted} after {ran} of {n} ticks; "
+                                f"amplifier disabled, no design written", aborted)
+    xa = np.asarray(x, dtype=float)
+    ok = ~np.isnan(xa)
+    if not ok.any():
+        raise DesignError("open-loop experiment: no sample recorded")
+    idx = np.arange(n)
+    if not ok.all():      # skipped ticks: linear interpolation between the samples around them
+        xa = np.interp(idx, idx[ok], xa[ok])
+    c = np.asarray(cmd, dtype=float)
+    d = int(delay_periods)
+    applied = np.concatenate([np.zeros(d), c[:-d]]) if d > 0 else c.copy()   # eq. 3: i(k) = u(k - d)
+    rec = RtRecord(t_s=idx * period_s, x_m=xa, applied_a=applied, command_a=c, ticks=n, ticks_run=ran,
+                   overruns=overruns, skipped_ticks=skipped, late_max_s=late_max * 1e-9, start_m=start_m,
+                   rt_report=rt_report)
+    if rec.overrun_fraction > max_overrun_fraction:
+        raise DesignError(f"refused to build a design: {skipped} of {n} ticks ({100 * rec.overrun_fraction:.1f} %) "
+                          f"were skipped by {overruns} deadline overruns (limit {100 * max_overrun_fraction:g} %); "
+                          f"the record's timing would be distorted. Rerun on a quieter machine "
+                          f"(see [rt]: SCHED_FIFO, cpu pinning)")
+    return rec
