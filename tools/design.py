@@ -53,8 +53,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _source() -> str:
-    source = "nctf design " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["design"] else "nctf design"
-    return source + f" ({datetime.date.today().isoformat()})"
+    if sys.argv[1:2] != ["design"]:
+        return f"nctf design ({datetime.date.today().isoformat()})"
+    words: list[str] = []
+    for a in sys.argv[2:]:
+        if a == "" and words and words[-1].startswith("--"):
+            words[-1] += "="     # `--figure ''` as `--figure=`: the design file's writer turns ' into "
+        else:
+            words.append(shlex.quote(a))
+    return "nctf design " + " ".join(words) + f" ({datetime.date.today().isoformat()})"
 
 
 def run_design_rt(args: argparse.Namespace) -> tuple:
@@ -85,10 +92,13 @@ def run_design_rt(args: argparse.Namespace) -> tuple:
         axis.configure(period_s)
         try:
             start_m = measure_position(axis, period_s)
-            plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
-                                 viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
-                                 peak_speed_m_per_s=args.peak_speed, current_a=args.current,
-                                 start_m=start_m, travel_limit_m=limits.soft_travel_m)
+            try:
+                plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
+                                     viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
+                                     peak_speed_m_per_s=args.peak_speed, current_a=args.current,
+                                     start_m=start_m, travel_limit_m=limits.soft_travel_m)
+            except DesignError as exc:
+                raise DesignError(f"{exc} (measured start of the table: {start_m * 1e3:.3f} mm)") from None
             if stop.requested:
                 raise DesignError(f"interrupted by {stop.reason} before the experiment")
             print(f"nctf design: open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms from "

@@ -1,0 +1,266 @@
+"""`nctf design --config`: step I of section 3.2 (the open-loop pulse) on a deployment's
+backend under the real-time clock (controller.open_loop_rt), then design_from_record.
+
+- sim backend through a deployment config, real clock: K = Kf/M and the NCT of the
+  virtual-clock design (the sim plant advances one period per tick; only timing differs);
+- the runner's overrun accounting and refusal, and a fault mid-record, under the
+  virtual clock (deterministic);
+- end to end against `nctf emulate` (the hw backend through the real drivers): the
+  design, the refusal of a pulse that would leave the travel range, a beam loss and a
+  SIGTERM during the experiment, each leaving the drive disabled with zero current.
+No timing assertions: the real-clock runs assert physics and accounting only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller import design_procedure as dp
+from controller.design_data import load_design
+from controller.open_loop_rt import ExperimentAborted, experiment_limits, run_open_loop_rt
+from controller.rt import VirtualClock
+from controller.supervisor import Limits
+from drivers import cia402_framing as f
+from hal.errors import FAULT_BEAM, DesignError
+from sim_backend.axis import SimAxis
+from sim_backend.emulator import EmulatorControl
+from sim_backend.params import StageParams
+from test_end_to_end_hw import NCTF, ROOT, read_json_line, sub_once, write_configs, write_service_config
+from tools import design as design_tool
+
+P = StageParams()
+K_TRUE = P.force_constant_n_per_a / P.mass_kg
+PERIOD_S = 400e-6
+SIM_DESIGN = load_design(ROOT / "config/design/sim-default.toml")   # = the virtual-clock design (test_design.py)
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    design_tool.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def nct_at(design, e_m: float) -> float:
+    return float(np.interp(e_m, design.nct_e_m, design.nct_de_m_per_s))
+
+
+def sim_config(tmp_path: Path, initial_position_m: float | None = None) -> Path:
+    text = (ROOT / "config/sim.toml").read_text()
+    if initial_position_m is not None:
+        text = sub_once(r"^\[stage\]$", f"[stage]\ninitial_position_m = {initial_position_m!r}", text)
+    out = tmp_path / "sim.toml"
+    out.write_text(text)
+    return out
+
+
+def plan(**kw) -> dp.PulsePlan:
+    return dp.plan_pulse(mass_kg=P.m_eff_kg, force_constant_n_per_a=P.force_constant_n_per_a,
+                         viscous_n_s_per_m=P.cn_eff_n_s_per_m, coulomb_n=P.fc_eff_n, **kw)
+
+
+# -- sim backend through a deployment config, real-time clock --------------------------------------------
+def test_sim_deployment_real_clock_matches_virtual_design(tmp_path):
+    out = tmp_path / "d.toml"
+    args = parse("--config", str(sim_config(tmp_path)), "--out", str(out), "--figure", "")
+    design, info, plan_, (t, x, i) = design_tool.run_design(args)
+    rec = info["rt"]
+    assert info["backend"] == "sim" and rec.t_s[1] == pytest.approx(PERIOD_S)
+    assert rec.ticks_run + rec.skipped_ticks == rec.ticks == t.size
+    assert design.gain_m_per_s2_per_a == pytest.approx(K_TRUE, rel=0.02)
+    for e in (1e-3, 5e-3):
+        assert nct_at(design, e) == pytest.approx(nct_at(SIM_DESIGN, e), rel=0.03), e
+    # the pulse as planned: 2 A for ~26.8 ms, applied one period after it was written (eq. 3)
+    n_pulse = int(round(plan_.duration_s / PERIOD_S))
+    assert np.all(rec.command_a[:n_pulse] == 2.0) and np.all(rec.command_a[n_pulse:] == 0.0)
+    assert i[0] == 0.0 and np.all(i[1:n_pulse + 1] == 2.0) and i[n_pulse + 1] == 0.0
+    # the real-time set-up is undone (this is the pytest process)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER and gc.isenabled()
+    print(f"\nsim, real clock: K = {design.gain_m_per_s2_per_a:.4f} (Kf/M {K_TRUE:.4f}), overruns {rec.overruns} "
+          f"({rec.skipped_ticks} skipped), max lateness {rec.late_max_s * 1e6:.0f} us")
+
+
+def test_sim_refuses_a_pulse_that_would_leave_the_travel_range(tmp_path, capsys):
+    out = tmp_path / "d.toml"
+    # predicted stop 12 + 9.4 mm (+10 %) > 20 mm: refused before the amplifier is enabled
+    rc = design_tool.run(parse("--config", str(sim_config(tmp_path, 12e-3)), "--out", str(out), "--figure", ""))
+    err = capsys.readouterr().err
+    assert rc == 2 and "refused" in err and "12.000 mm" in err, err
+    assert not out.exists()
+
+
+# -- the runner under the virtual clock: overruns, a fault -------------------------------------------------
+def configured_sim(**params) -> SimAxis:
+    ax = SimAxis(StageParams(**params))
+    ax.configure(PERIOD_S)
+    return ax
+
+
+def test_skipped_ticks_are_counted_held_and_interpolated():
+    pl = plan()
+    clock = VirtualClock()
+    for w in (10, 200, 400):           # three waits 1.5 periods late: one tick skipped each
+        clock.add_lateness(w, 1.5 * PERIOD_S)
+    ax = configured_sim()
+    rec = run_open_loop_rt(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock)
+    assert rec.overruns == 3 and rec.skipped_ticks == 3 and rec.ticks_run == rec.ticks - 3
+    # wait 10 woke 1.5 periods late: tick 10 skipped, its sample interpolated, tick 11 run on time
+    x = rec.x_m
+    assert not np.any(np.isnan(x)) and x[10] == pytest.approx(0.5 * (x[9] + x[11]), abs=1e-15)
+    assert x[11] > x[9] > 0.0
+    # the drive holds the pulse over the skipped tick; the applied current is it, one period later
+    assert rec.command_a[10] == 2.0 and rec.applied_a[11] == 2.0
+    assert ax.state == "inactive" and ax.stage.applied_current_a == 0.0
+
+
+def test_too_many_overruns_refuse_the_design():
+    pl = plan()
+    clock = VirtualClock()
+    for w in range(100, 300, 2):       # 100 late waits, each skipping one tick: ~3.7 % of 2718
+        clock.add_lateness(w, 1.2 * PERIOD_S)
+    ax = configured_sim()
+    with pytest.raises(DesignError, match="refused to build a design: 100 of 2718 ticks"):
+        run_open_loop_rt(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
+                         overrun_fault_count=1000)
+    assert ax.stage.applied_current_a == 0.0
+
+
+class BeamLostAt(SimAxis):
+    """Sim axis whose sensor loses the beam at read number `at`."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__(StageParams())
+        self.at, self.reads = at, 0
+
+    def read(self) -> float:
+        self.reads += 1
+        if self.reads == self.at:
+            self.inject_fault(FAULT_BEAM, "beam lost")
+        return super().read()
+
+
+def test_fault_mid_pulse_aborts_with_its_name_and_zero_current():
+    ax = BeamLostAt(30)                # inside the 67-tick pulse
+    ax.configure(PERIOD_S)
+    with pytest.raises(ExperimentAborted, match="'beam' fault") as ei:
+        run_open_loop_rt(ax, plan(), PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
+    assert ei.value.fault == "beam"
+    assert ax.state == "fault" and ax.stage.applied_current_a == 0.0 and ax._pending_a == 0.0
+
+
+def test_soft_travel_applies_and_following_error_does_not():
+    lim = experiment_limits(Limits(soft_travel_m=20e-3, following_error_m=1e-6), 5e-3)
+    assert lim.soft_travel_m == 5e-3 and lim.following_error_m == float("inf")
+    ax = configured_sim()
+    # a 9.4 mm pulse under a 5 mm soft travel limit (plan checked against 20 mm): tripped on the way
+    with pytest.raises(ExperimentAborted, match="'travel' fault"):
+        run_open_loop_rt(ax, plan(), PERIOD_S, lim, clock=VirtualClock())
+    assert 5e-3 < ax.stage.position_m < 6e-3 and ax.stage.applied_current_a == 0.0
+
+
+# -- end to end: nctf emulate + nctf design --config (hw backend, the real drivers) ------------------------
+@pytest.fixture
+def emulator(tmp_path):
+    emu_toml, link = write_configs(tmp_path)
+    emu = subprocess.Popen(NCTF + ["emulate", "--config", str(emu_toml)], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    ctl = None
+    try:
+        ready = read_json_line(emu, 30)
+        ctl = EmulatorControl("127.0.0.1", ready["control_port"], timeout_s=10)
+        yield {"ctl": ctl, "config": write_service_config(tmp_path, link, ready["can_port"]), "tmp": tmp_path}
+    finally:
+        if ctl is not None:
+            ctl.close()
+        if emu.poll() is None:
+            emu.kill()
+        emu.wait(10)
+
+
+def emu_status(ctl) -> dict:
+    ans = ctl("status")
+    assert ans.startswith("ok "), ans
+    return json.loads(ans[3:])
+
+
+def assert_drive_safe(ctl) -> dict:
+    es = emu_status(ctl)
+    assert es["applied_current_a"] == 0.0 and es["drive_state"] != "operation enabled", es
+    assert es["last_rpdo_controlword"] == f.CW_SHUTDOWN and es["last_rpdo_current_a"] == 0.0, es
+    return es
+
+
+def design_cmd(env, out: Path) -> list[str]:
+    return NCTF + ["design", "--config", str(env["config"]), "--out", str(out), "--figure", ""]
+
+
+def test_emulated_hw_design(emulator):
+    out = emulator["tmp"] / "design.toml"
+    r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = load_design(out)
+    assert d.gain_m_per_s2_per_a == pytest.approx(K_TRUE, rel=0.05)
+    for e in (1e-3, 5e-3):
+        assert nct_at(d, e) == pytest.approx(nct_at(SIM_DESIGN, e), rel=0.10), e
+    head = out.read_text().split("[design]")[0]
+    m = re.search(r"(\d+) ticks, (\d+) overruns \((\d+) ticks skipped", head)
+    assert m and "hw backend" in head, head
+    es = assert_drive_safe(emulator["ctl"])
+    assert 8e-3 < es["position_m"] < 11e-3, es          # the pulse moved the table ~9.4 mm, and it stopped
+    print(f"\nemulated hw: K = {d.gain_m_per_s2_per_a:.4f} (Kf/M {K_TRUE:.4f}); NCT(1 mm) = "
+          f"{nct_at(d, 1e-3) * 1e3:.3f} mm/s (sim {nct_at(SIM_DESIGN, 1e-3) * 1e3:.3f}), NCT(5 mm) = "
+          f"{nct_at(d, 5e-3) * 1e3:.3f} mm/s (sim {nct_at(SIM_DESIGN, 5e-3) * 1e3:.3f}); "
+          f"{m.group(2)} overruns, {m.group(3)} of {m.group(1)} ticks skipped")
+
+
+def test_emulated_hw_refusal_from_the_measured_start(emulator):
+    ctl = emulator["ctl"]
+    assert ctl("set_position 0.012") == "ok"
+    out = emulator["tmp"] / "design.toml"
+    r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "refused" in r.stderr and "12.0" in r.stderr, r.stderr[-3000:]
+    assert not out.exists()
+    es = emu_status(ctl)
+    assert es["position_m"] == pytest.approx(12e-3, abs=1e-7) and es["applied_current_a"] == 0.0, es
+    assert es["drive_state"] != "operation enabled"
+
+
+def run_until_enabled(env, out: Path) -> subprocess.Popen:
+    proc = subprocess.Popen(design_cmd(env, out), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 30
+    while emu_status(env["ctl"])["drive_state"] != "operation enabled":
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < end, "the design never enabled the drive"
+        time.sleep(0.01)
+    return proc
+
+
+def test_emulated_hw_beam_loss_aborts(emulator):
+    ctl = emulator["ctl"]
+    out = emulator["tmp"] / "design.toml"
+    proc = run_until_enabled(emulator, out)
+    assert ctl("beam_lost 1") == "ok"
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 3 and "'beam' fault" in err and "no design written" in err, err[-3000:]
+    assert not out.exists()
+    assert_drive_safe(ctl)
+
+
+def test_emulated_hw_sigterm_aborts(emulator):
+    out = emulator["tmp"] / "design.toml"
+    proc = run_until_enabled(emulator, out)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 3 and "interrupted by SIGTERM" in err, err[-3000:]
+    assert not out.exists()
+    assert_drive_safe(emulator["ctl"])
