@@ -67,7 +67,8 @@ def _source() -> str:
 def run_design_rt(args: argparse.Namespace) -> tuple:
     """The experiment on the deployment's backend under the real-time clock."""
     from controller import deploy_config
-    from controller.open_loop_rt import StopRequest, experiment_limits, measure_position, run_open_loop_rt
+    from controller.open_loop_rt import (ExperimentAborted, StopRequest, experiment_limits, measure_position,
+                                         run_open_loop_rt)
     from controller.rt import RtClock
     from controller.service import build_axis
 
@@ -100,7 +101,8 @@ def run_design_rt(args: argparse.Namespace) -> tuple:
             except DesignError as exc:
                 raise DesignError(f"{exc} (measured start of the table: {start_m * 1e3:.3f} mm)") from None
             if stop.requested:
-                raise DesignError(f"interrupted by {stop.reason} before the experiment")
+                raise ExperimentAborted(f"interrupted by {stop.reason} before the experiment; no design written",
+                                        stop.reason)
             print(f"nctf design: open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms from "
                   f"{start_m * 1e3:.3f} mm on the {backend} backend ({dep.path}), record {plan.record_s:.2f} s at "
                   f"{period_s * 1e6:.0f} us", file=sys.stderr, flush=True)
