@@ -10,6 +10,7 @@ beyond the last point the last value is held (a speed / deceleration limit).
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +71,7 @@ def save_design(design: NctfDesign, path: str | Path, header: str = "") -> None:
         if isinstance(value, list):
             lines.append(f"{name} = {_fmt_list(value)}")
         elif isinstance(value, str):
-            lines.append(f"{name} = {value!r}".replace("'", '"'))
+            lines.append(f"{name} = {json.dumps(value)}")   # a JSON string is a valid TOML basic string
         else:
             lines.append(f"{name} = {value!r}")
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -103,3 +103,12 @@ def test_committed_design_is_reproducible(designed):
     for name in ("kp_a_s_per_m", "ki_a_per_m", "gain_m_per_s2_per_a", "lambda_s", "td_s"):
         assert getattr(committed, name) == pytest.approx(getattr(fresh, name), rel=1e-9), name
     assert np.allclose(committed.nct_de_m_per_s, fresh.nct_de_m_per_s, rtol=1e-9)
+
+
+def test_design_file_round_trips_any_source_string(tmp_path):
+    from controller.design_data import save_design
+    import dataclasses
+    d = dataclasses.replace(load_design("config/design/sim-default.toml"),
+                            source="nctf design --figure '' --out 'a b/c.toml' \\ \"q\" \u00b5m")
+    save_design(d, tmp_path / "d.toml", header="line one\nline 'two'")
+    assert load_design(tmp_path / "d.toml") == d
