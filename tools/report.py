@@ -6,6 +6,7 @@ Standalone: `python -m tools.report DIR [--paper paper-results.toml]`."""
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import math
 import sys
@@ -545,7 +546,7 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
         f"- {len(doc.get('runs', []))} runs, {fmt(meta.get('simulated_s'))} simulated s "
         f"in {fmt(meta.get('wall_s'))} s wall "
         f"with {meta.get('jobs', '-')} processes",
-        f"- paper values: `{paper_path}`" if paper_path else
+        f"- paper values: `{_shown_path(paper_path)}`" if paper_path else
         "- paper values: **paper-results.toml not found; the tables show our numbers only**",
         "",
         "Indexes (controller/metrics.py): t_r = 10-90 % rise time (the paper does not define it); OS = overshoot past "
@@ -555,6 +556,15 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
         "",
     ]
     return lines
+
+
+def _shown_path(path) -> str:
+    """A path relative to the repository root when it lies beside it (shared/...)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        return os.path.relpath(Path(path).resolve(), root)
+    except ValueError:
+        return str(path)
 
 
 def write_report(out_dir: Path | str, paper_toml: Path | str | None = None) -> Path:
