@@ -559,12 +559,12 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
 
 
 def _shown_path(path) -> str:
-    """A path relative to the repository root when it lies beside it (shared/...)."""
+    """The project's shared/ folder beside the checkout as ../shared/...; others as given."""
     root = Path(__file__).resolve().parents[1]
-    try:
-        return os.path.relpath(Path(path).resolve(), root)
-    except ValueError:
-        return str(path)
+    p = Path(path).resolve()
+    if p.is_relative_to(root.parent / "shared"):
+        return os.path.relpath(p, root)
+    return str(path)
 
 
 def write_report(out_dir: Path | str, paper_toml: Path | str | None = None) -> Path:
