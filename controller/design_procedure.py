@@ -184,10 +184,43 @@ def build_delta_block(nct_e_m: list[float], nct_de_m_per_s: list[float], delta_1
     return xs, ys
 
 
+def repair_glitches(t_s: np.ndarray, x_m: np.ndarray, accel_limit_m_per_s2: float = 20.0,
+                    max_fraction: float = 0.05) -> tuple[np.ndarray, int]:
+    """Find the samples of a record that no motion of the stage can produce and bridge
+    them by linear interpolation. A device stall shows as a held position (the driver
+    returns the last good sample) followed by a jump; both give a second difference far
+    beyond the largest acceleration the amplifier can cause (Kf I_max / M ~ 3.5 m/s^2;
+    one interferometer count is 0.008 m/s^2 at 400 us). The held stretch before a jump
+    is bridged too. Returns the repaired copy and the number of samples bridged; raises
+    DesignError when more than `max_fraction` of the record had to be bridged."""
+    x = np.array(x_m, dtype=float)
+    n = x.size
+    dt = float(t_s[1] - t_s[0])
+    acc = np.abs(np.diff(x, 2)) / (dt * dt)
+    bad = np.zeros(n, dtype=bool)
+    for j in np.flatnonzero(acc > accel_limit_m_per_s2) + 1:   # sample j is the middle one
+        bad[j] = True
+        if j + 1 < n:
+            bad[j + 1] = True
+        k = j - 1
+        while k > 0 and x[k] == x[k - 1] and x[k] != x[j + 1 if j + 1 < n else j]:
+            bad[k] = True                                        # held while the table moved
+            k -= 1
+    n_bad = int(bad.sum())
+    if n_bad > max_fraction * n:
+        raise DesignError(f"the open-loop record has {n_bad} of {n} samples that no motion can produce "
+                          f"(held or jumping positions: a device stall?); repeat the experiment")
+    if n_bad:
+        good = ~bad
+        x[bad] = np.interp(np.flatnonzero(bad), np.flatnonzero(good), x[good])
+    return x, n_bad
+
+
 def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, beta_1_per_s: float = 110.0,
                        n: int = 3, zeta: float = 0.565, wn_rad_per_s: float = 45.74, source: str = "") -> tuple[NctfDesign, dict]:
     """Steps I-IV from one open-loop record. Returns the design and the intermediate
     data (for the figure and the report)."""
+    x_m, n_bridged = repair_glitches(t_s, x_m)
     ident = identify(t_s, x_m, i_applied_a)
     s, speed, decel = measured_nct(t_s, x_m, i_applied_a)
     nct_e, nct_de, e_l = build_nct(s, speed, beta_1_per_s)
@@ -199,7 +232,8 @@ def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray
         lambda_s=1.0 / (n * beta_1_per_s), zeta=zeta, wn_rad_per_s=wn_rad_per_s, gain_m_per_s2_per_a=k,
         kp_a_s_per_m=2.0 * zeta * wn_rad_per_s / k, ki_a_per_m=wn_rad_per_s ** 2 / k,
         nct_e_m=nct_e, nct_de_m_per_s=nct_de, delta_de_m_per_s=d_de, delta_dde_m_per_s2=d_dde, source=source)
-    info = {"identified": ident, "e_l_m": e_l, "s_m": s, "speed_m_per_s": speed, "decel_m_per_s2": decel}
+    info = {"identified": ident, "e_l_m": e_l, "s_m": s, "speed_m_per_s": speed, "decel_m_per_s2": decel,
+            "bridged_samples": n_bridged}
     return design, info
 
 

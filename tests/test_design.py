@@ -112,3 +112,28 @@ def test_design_file_round_trips_any_source_string(tmp_path):
                             source="nctf design --figure '' --out 'a b/c.toml' \\ \"q\" \u00b5m")
     save_design(d, tmp_path / "d.toml", header="line one\nline 'two'")
     assert load_design(tmp_path / "d.toml") == d
+
+
+def test_a_device_stall_in_the_record_is_bridged(designed):
+    """A driver that tolerated silent ticks returns held positions, then a jump: the
+    design from such a record equals the clean one; too many of them refuse it."""
+    clean, _, _, (t, x, i) = designed
+    x_bad = x.copy()
+    for start in (300, 900, 1600):               # 25-tick stalls: at speed, slowing, near the stop
+        x_bad[start:start + 25] = x_bad[start - 1]
+    d, info = dp.design_from_record(t, x_bad, i)
+    assert info["bridged_samples"] >= 3 * 25
+    assert d.gain_m_per_s2_per_a == pytest.approx(clean.gain_m_per_s2_per_a, rel=0.01)
+    for e in (1e-3, 5e-3):
+        assert np.interp(e, d.nct_e_m, d.nct_de_m_per_s) == pytest.approx(
+            np.interp(e, clean.nct_e_m, clean.nct_de_m_per_s), rel=0.01)
+    x_worse = x.copy()
+    for start in range(200, 2000, 100):          # 18 stalls of 25 ticks: 16 % of the record
+        x_worse[start:start + 25] = x_worse[start - 1]
+    with pytest.raises(DesignError, match="no motion can produce"):
+        dp.design_from_record(t, x_worse, i)
+
+
+def test_clean_record_needs_no_bridging(designed):
+    _, info, _, _ = designed
+    assert info["bridged_samples"] == 0

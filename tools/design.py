@@ -198,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
               f"Regenerate with: {design.source}\n"
               f"open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms; identified K = "
               f"{ident.gain_m_per_s2_per_a:.4f} m/s^2/A, alpha = {ident.alpha_1_per_s:.3f} 1/s, "
-              f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um")
+              f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um; "
+              f"{info['bridged_samples']} record samples bridged (device stalls)")
     rec = info.get("rt")
     if rec is not None:
         applied = ", ".join(r["step"] for r in rec.rt_report if r["applied"]) or "none"
