@@ -58,7 +58,28 @@ def bench_sim(seconds_simulated: float = 2.0, repeats: int = 5) -> dict[str, flo
         w = statistics.median(walls)
         results[ctrl] = sim_s / w
         results[ctrl + "_us_per_tick"] = w / len(tr["t"]) * 1e6
+    results.update(bench_plant())
     return results
+
+
+def bench_plant(n: int = 20000, repeats: int = 7) -> dict[str, float]:
+    """One FrictionStage.advance(400 us) in us: sliding at 30 mm/s and pre-sliding."""
+    from sim_backend.params import StageParams
+    from sim_backend.plant import FrictionStage
+    out = {}
+    for label, v0, current_a in (("plant_sliding_us", 0.03, 0.06), ("plant_presliding_us", 0.0, 0.03)):
+        times = []
+        for _ in range(repeats):
+            st = FrictionStage(StageParams(), 400e-6)
+            st.velocity_m_per_s = v0
+            st.set_current(current_a)
+            adv = st.advance
+            t0 = time.perf_counter()
+            for _ in range(n):
+                adv(400e-6)
+            times.append((time.perf_counter() - t0) / n * 1e6)
+        out[label] = statistics.median(times)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
         print("| law | simulated s per wall s | us per tick (plant + law + loop) |\n|---|---|---|")
         for ctrl in ("ar-cm", "cm", "pddo-a", "pddo-b"):
             print(f"| {ctrl} | {res[ctrl]:.1f} | {res[ctrl + '_us_per_tick']:.1f} |")
+        from sim_backend.params import StageParams
+        print(f"\nplant: one advance(400 us) with {StageParams().substeps} sub-steps: {res['plant_sliding_us']:.2f} us sliding, "
+              f"{res['plant_presliding_us']:.2f} us pre-sliding")
         return 0
     module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
