@@ -3,6 +3,8 @@ invariants on recorded traces (one design, the committed one, for every conditio
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -73,3 +75,14 @@ def test_tracking_ar_cm_rms_below_pddo_b():
     _, ar = run("ar-cm", inp="sine_50um_1hz")
     _, pb = run("pddo-b", inp="sine_50um_1hz")
     assert ar["e_rms_m"] < pb["e_rms_m"]
+
+
+def test_eight_substeps_are_enough_in_closed_loop():
+    """The default 8 sub-steps against 64 on the calibrated (soft) contact: the measured
+    traces differ by at most a few interferometer counts."""
+    spec = RunSpec("test", "default", "step_1mm", "ar-cm", 0)
+    fine = dataclasses.replace(STAGE, sensor_noise_m=0.0, substeps=64)
+    coarse = dataclasses.replace(STAGE, sensor_noise_m=0.0)
+    a = run_closed_loop(spec, coarse, DESIGN, PDDO)
+    b = run_closed_loop(spec, fine, DESIGN, PDDO)
+    assert np.max(np.abs(a["x"] - b["x"])) <= 3 * STAGE.sensor_resolution_m   # measured: 2 counts
