@@ -367,3 +367,24 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
     out, err = emu_proc.communicate(timeout=10)
     assert emu_proc.returncode == 0, err
     assert "emulator_stopped" in out and not stack["link"].exists()
+
+
+def test_a_killed_service_leaves_the_drive_disabled_by_its_watchdog(stack):
+    """A crash the process cannot handle (SIGKILL: no finally, no signal handler): the
+    drive's own RPDO watchdog (devices.md; 50 ms in the emulator's config) disables the
+    output and raises EMCY 0x8250, so the coil carries no current."""
+    ctl = stack["ctl"]
+    c = Client(stack["command"], stack["telemetry"], timeout_s=10, ctx=stack["ctx"])
+    try:
+        c.enable()
+        c.sine(0.5e-3, 2.0)                            # a current is flowing
+        wait_for(lambda: abs(emu_status(ctl)["applied_current_a"]) > 1e-4, 10, "current in the coil")
+        assert emu_status(ctl)["drive_state"] == "operation enabled"
+        stack["svc"].kill()
+        stack["svc"].wait(10)
+        st = wait_for(lambda: (s := emu_status(ctl))["drive_state"] != "operation enabled" and s, 5,
+                      "the drive's watchdog")
+        assert st["applied_current_a"] == 0.0, st
+        assert "fault" in st["drive_state"], st
+    finally:
+        c.close()
