@@ -137,3 +137,24 @@ def test_a_device_stall_in_the_record_is_bridged(designed):
 def test_clean_record_needs_no_bridging(designed):
     _, info, _, _ = designed
     assert info["bridged_samples"] == 0
+
+
+def test_redesign_from_a_saved_record_without_moving_the_stage(tmp_path):
+    rec = tmp_path / "rec.npz"
+    out1, out2 = tmp_path / "d1.toml", tmp_path / "d2.toml"
+    assert design_tool.run(run_tool("--out", str(out1), "--figure", "", "--record", str(rec))) == 0
+    # the same record, another beta: the identified plant is the same, the NCT line is not
+    assert design_tool.run(run_tool("--out", str(out2), "--figure", "", "--from-record", str(rec),
+                                    "--beta", "80")) == 0
+    d1, d2 = load_design(out1), load_design(out2)
+    assert d2.gain_m_per_s2_per_a == d1.gain_m_per_s2_per_a
+    assert d2.beta_1_per_s == 80 and d2.nct_de_m_per_s[1] / d2.nct_e_m[1] == pytest.approx(80)
+    assert d2.td_s == pytest.approx(1 / 160) and d2.nct_e_m[1] > d1.nct_e_m[1]   # a flatter line meets the curve later
+    assert "saved record" in out2.read_text()
+
+
+def test_from_record_rejects_a_file_that_is_not_a_record(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, a=np.zeros(3))
+    assert design_tool.run(run_tool("--out", str(tmp_path / "d.toml"), "--figure", "", "--from-record", str(bad))) == 2
+    assert "not an open-loop record" in capsys.readouterr().err

@@ -36,6 +36,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="HAL backend: 'sim' without --config; with --config it must match the file's (default: the file's)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"design file to write (default {DEFAULT_OUT})")
     p.add_argument("--figure", default="docs/figures/design-nct.png", help="PNG of the NCT and delta-block (Fig. 3a)")
+    p.add_argument("--record", default=None, metavar="FILE.npz",
+                   help="also save the open-loop record (t_s, x_m, i_applied_a, pulse) for later re-design")
+    p.add_argument("--from-record", default=None, metavar="FILE.npz",
+                   help="build the design from a saved record instead of running the experiment "
+                        "(new beta / n / zeta / wn without moving the stage)")
     p.add_argument("--beta", type=float, default=110.0, help="NCT slope near the origin [1/s] (paper: 110)")
     p.add_argument("--n", type=int, default=3, help="lambda = 1/(n beta) (paper: 3)")
     p.add_argument("--zeta", type=float, default=0.565, help="PI design damping ratio (paper: 0.565)")
@@ -121,7 +126,34 @@ def run_design_rt(args: argparse.Namespace) -> tuple:
     return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
 
+def save_record(path: str | Path, plan: dp.PulsePlan, record: tuple, backend: str) -> None:
+    t, x, i_applied = record
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, t_s=t, x_m=x, i_applied_a=i_applied, pulse_current_a=plan.current_a,
+                        pulse_duration_s=plan.duration_s, predicted_travel_m=plan.predicted_travel_m,
+                        backend=backend)
+
+
+def design_from_saved(args: argparse.Namespace) -> tuple:
+    """Steps I-IV on a record saved by --record: no experiment, nothing moves."""
+    try:
+        with np.load(args.from_record) as z:
+            t, x, i_applied = z["t_s"], z["x_m"], z["i_applied_a"]
+            plan = dp.PulsePlan(current_a=float(z["pulse_current_a"]), duration_s=float(z["pulse_duration_s"]),
+                                record_s=float(t[-1] + (t[1] - t[0])), predicted_peak_speed_m_per_s=float("nan"),
+                                predicted_travel_m=float(z["predicted_travel_m"]))
+            backend = f"{z['backend']} (saved record {args.from_record})"
+    except (OSError, KeyError, ValueError) as exc:
+        raise DesignError(f"{args.from_record}: not an open-loop record saved by nctf design --record ({exc})") from None
+    design, info = dp.design_from_record(t, x, i_applied, beta_1_per_s=args.beta, n=args.n, zeta=args.zeta,
+                                         wn_rad_per_s=args.wn, source=_source())
+    info["backend"] = backend
+    return design, info, plan, (t, x, i_applied)
+
+
 def run_design(args: argparse.Namespace) -> tuple:
+    if getattr(args, "from_record", None):
+        return design_from_saved(args)
     if getattr(args, "config", None):
         return run_design_rt(args)
     stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
@@ -183,7 +215,7 @@ def draw(design, info, path: str | Path) -> None:
 def run(args: argparse.Namespace) -> int:
     from controller.open_loop_rt import ExperimentAborted
     try:
-        design, info, plan, _ = run_design(args)
+        design, info, plan, record = run_design(args)
     except ExperimentAborted as exc:      # a fault, a signal: the amplifier is already disabled
         print(f"nctf design: {exc}", file=sys.stderr)
         return 3
@@ -209,6 +241,9 @@ def run(args: argparse.Namespace) -> int:
                    f"applied current = command delayed {info['delay_periods']} period(s) (eq. 3); "
                    f"real-time set-up applied: {applied}")
     save_design(design, args.out, header=header)
+    if getattr(args, "record", None):
+        save_record(args.record, plan, record, info["backend"])
+        print(f"wrote the open-loop record {args.record}")
     if args.figure:
         draw(design, info, args.figure)
     print(header)
