@@ -135,9 +135,13 @@ def run(args: argparse.Namespace) -> int:
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), initializer=_init_worker,
                              initargs=(stage, design, pddo, ec.period_s, str(traces))) as pool:
         futures = [pool.submit(_do_run, s) for s in specs]
+        shown = 0.0
         for n_done, fut in enumerate(as_completed(futures), 1):
             runs.append(fut.result())
-            _progress(n_done, len(specs), t0)
+            now = time.monotonic()
+            if now - shown >= 0.2 or n_done == len(specs):   # a few redraws a second, not one per run
+                _progress(n_done, len(specs), t0)
+                shown = now
     wall = time.monotonic() - t0
     runs.sort(key=lambda r: r["run_id"])
     sim_s = sum(INPUTS[r["input"]].record_s for r in runs)
