@@ -26,7 +26,7 @@ from controller import protocol as P
 from controller.deploy_config import DeployConfig
 from controller.loop import ControlLoop
 from controller.recorder import FLAG_OVERRUN, Recorder
-from controller.rt import RtClock, VirtualClock, setup_realtime, undo_realtime
+from controller.rt import RtClock, VirtualClock, schedule, setup_realtime, undo_realtime
 from controller.supervisor import Supervisor
 from controller.telemetry import TelemetryPublisher
 from controller.trajectory import Buffered, Hold, Move, Sine, Step
@@ -428,9 +428,7 @@ class Service:
             # -- critical section: overrun policy, the tick ---------------------------
             skipped = 0
             if now - deadline >= T:           # its whole period has passed: skip, do not burst
-                k_run = (now - t0) // T
-                skipped = k_run - k
-                k = k_run
+                k, skipped = schedule(k, now, t0, T)
                 deadline = t0 + k * T
                 sup.note_overrun(k * period_s)
             late_s = (now - deadline) * 1e-9

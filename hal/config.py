@@ -122,7 +122,3 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str = "<config>", pr
             raise ConfigError(f"{where}: missing required key {prefix}{name!r}")
     return cls(**kwargs)
 
-
-def to_mapping(obj: Any) -> dict[str, Any]:
-    """Dataclass -> plain dict (for results files and logs)."""
-    return dataclasses.asdict(obj)
