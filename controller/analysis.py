@@ -46,8 +46,19 @@ class PlantModel:
     def with_mass_scale(self, scale: float) -> "PlantModel":
         return replace(self, mass_kg=self.mass_kg * scale)
 
+    def with_viscous_scale(self, scale: float) -> "PlantModel":
+        return replace(self, viscous_n_s_per_m=self.viscous_n_s_per_m * scale)
+
 
 NOMINAL = PlantModel()
+
+#: the linear part of section 4's conditions (sim_backend.params.CONDITIONS): Coulomb
+#: friction is not in the linear model, so friction x4 / viscous x2 is viscous x2 here
+CONDITION_PLANTS: dict[str, PlantModel] = {
+    "default": NOMINAL,
+    "mass_x2": NOMINAL.with_mass_scale(2.0),
+    "friction_x4": NOMINAL.with_viscous_scale(2.0),
+}
 
 
 # -- building blocks -----------------------------------------------------------------
@@ -129,6 +140,26 @@ class LoopAnalysis:
         gm_db = 20.0 * math.log10(gm) if gm and np.isfinite(gm) and gm > 0 else float("inf")
         return gm_db, float(pm), float(sm)
 
+    def bandwidth_rad_per_s(self) -> float:
+        """-3 dB bandwidth of T(z): the lowest w at which |T(e^jwT)| falls below
+        |T(1)|/sqrt(2) (after any resonance peak). nan for an unstable loop or one that
+        never falls below it before Nyquist."""
+        if not self.stable:
+            return float("nan")
+        num, den = _tf_polys(self.closed_loop)
+        mag = lambda w: abs(np.polyval(num, np.exp(1j * w * self.period_s)) /  # noqa: E731
+                            np.polyval(den, np.exp(1j * w * self.period_s)))
+        level = mag(0.0) / math.sqrt(2.0)
+        w = np.geomspace(1e-2, math.pi / self.period_s, 4000)
+        below = np.nonzero(np.array([mag(x) for x in w]) < level)[0]
+        if below.size == 0 or below[0] == 0:
+            return float("nan")
+        lo, hi = w[below[0] - 1], w[below[0]]
+        for _ in range(60):                      # bisection on the crossing
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if mag(mid) >= level else (lo, mid)
+        return 0.5 * (lo + hi)
+
     def disturbance_magnitude(self, w_rad_per_s: np.ndarray) -> np.ndarray:
         """|X/F|(e^{jwT}) [m/N]."""
         z = np.exp(1j * np.asarray(w_rad_per_s) * self.period_s)
@@ -171,11 +202,15 @@ def nctf_loop(*, beta: float, delta: float, lam: float, td_s: float, kp: float, 
 
 
 def nctf_loop_from_design(design: NctfDesign, accel_reference: bool, plant: PlantModel = NOMINAL,
-                          period_s: float = PERIOD_S) -> LoopAnalysis:
-    """The linearised CM (accel_reference=False) or AR-CM loop of a design file."""
+                          period_s: float = PERIOD_S, n: int | None = None) -> LoopAnalysis:
+    """The linearised CM (accel_reference=False) or AR-CM loop of a design file; with
+    `n`, AR-CM uses lambda = 1/(n beta) instead of the design's lambda."""
+    lam = 0.0
+    if accel_reference:
+        lam = design.lambda_s if n is None else 1.0 / (n * design.beta_1_per_s)
     return nctf_loop(
         beta=design.beta_1_per_s, delta=design.delta_1_per_s,
-        lam=design.lambda_s if accel_reference else 0.0, td_s=design.td_s,
+        lam=lam, td_s=design.td_s,
         kp=design.kp_a_s_per_m, ki=design.ki_a_per_m,
         kfm=plant.kfm, alpha=plant.alpha_1_per_s, period_s=period_s,
         force_constant_n_per_a=plant.force_constant_n_per_a,
