@@ -174,7 +174,8 @@ def body_html(markdown_text: str) -> str:
                     items.append((len(m[1]), m[2].strip()))
                 elif items and lines[i].startswith("  ") and lines[i].strip():  # continuation
                     items[-1] = (items[-1][0], items[-1][1] + "\n" + lines[i].strip())
-                elif not lines[i].strip() and i + 1 < n and (_ITEM.match(lines[i + 1]) or lines[i + 1].startswith("  ")):
+                elif not lines[i].strip() and i + 1 < n and (
+                        _ITEM.match(lines[i + 1]) or lines[i + 1].startswith("  ")):
                     pass  # a blank line inside the list
                 else:
                     break
