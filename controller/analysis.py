@@ -160,6 +160,18 @@ class LoopAnalysis:
             lo, hi = (mid, hi) if mag(mid) >= level else (lo, mid)
         return 0.5 * (lo + hi)
 
+    def peak_gain(self) -> tuple[float, float]:
+        """(max |T(e^jwT)| / |T(1)|, the w [rad/s] where it is) up to Nyquist: the
+        resonance of the reference response (nan for an unstable loop)."""
+        if not self.stable:
+            return float("nan"), float("nan")
+        num, den = _tf_polys(self.closed_loop)
+        w = np.geomspace(1e-2, math.pi / self.period_s, 4000)
+        z = np.exp(1j * w * self.period_s)
+        mag = np.abs(np.polyval(num, z) / np.polyval(den, z)) / abs(np.polyval(num, 1.0) / np.polyval(den, 1.0))
+        k = int(np.argmax(mag))
+        return float(mag[k]), float(w[k])
+
     def disturbance_magnitude(self, w_rad_per_s: np.ndarray) -> np.ndarray:
         """|X/F|(e^{jwT}) [m/N]."""
         z = np.exp(1j * np.asarray(w_rad_per_s) * self.period_s)

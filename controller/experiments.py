@@ -60,15 +60,23 @@ class RunSpec:
 
 def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo: dict,
                     period_s: float = 400e-6, settle_s: float = 0.0) -> dict[str, np.ndarray]:
-    """One closed-loop run. Returns the trace (SI arrays t, xr, x, e, i, u_p1, u_p2,
-    integral, flags) from the instant the input starts (t = 0)."""
-    inp = INPUTS[spec.input]
-    params = stage.with_condition(spec.condition)
+    """One closed-loop run of the paper's experiments (`spec`: condition, input, law,
+    rep = noise seed 1000 + rep). Returns the trace from the instant the input starts."""
     if spec.n:
         design = dataclasses.replace(design, n=spec.n, lambda_s=1.0 / (spec.n * design.beta_1_per_s))
-    axis = make_axis("sim", {}, params=params, seed=1000 + spec.rep)
+    return simulate(spec.controller, stage.with_condition(spec.condition), design, pddo,
+                    INPUTS[spec.input], seed=1000 + spec.rep, period_s=period_s, settle_s=settle_s)
+
+
+def simulate(controller: str, params: StageParams, design: NctfDesign, pddo: dict, inp: Input,
+             seed: int = 0, period_s: float = 400e-6, settle_s: float = 0.0) -> dict[str, np.ndarray]:
+    """A closed-loop run of law `controller` on the emulated stage `params` (any
+    StageParams, e.g. with friction switched off) under the virtual clock. Returns the
+    trace (SI arrays t, xr, x, e, i, u_p1, u_p2, integral, flags) from the instant the
+    input starts (t = 0)."""
+    axis = make_axis("sim", {}, params=params, seed=seed)
     axis.configure(period_s)
-    law = make_law(spec.controller, design=design, pddo=pddo, period_s=period_s,
+    law = make_law(controller, design=design, pddo=pddo, period_s=period_s,
                    current_limit_a=params.current_limit_a)
     n_settle = int(round(settle_s / period_s))
     n_run = int(round(inp.record_s / period_s))

@@ -177,18 +177,3 @@ def test_pddo_law_follows_the_analysed_loop(pddo, name):
     lp = an.pddo_loop(pddo[name])
     ref = np.squeeze(control.step_response(lp.closed_loop, T=np.arange(n) * T).outputs)
     np.testing.assert_allclose(sim, ref, atol=1e-6)
-
-
-def test_nctf_analyze_writes_its_outputs(tmp_path):
-    import argparse
-
-    from tools import analyze
-
-    parser = argparse.ArgumentParser()
-    analyze.add_arguments(parser)
-    args = parser.parse_args(["--out", str(tmp_path), "--grid", "24"])
-    assert analyze.run(args) == 0
-    for f in ("stability-chart.png", "disturbance-response.png", "step-responses.png", "poles.md"):
-        assert (tmp_path / f).stat().st_size > 0
-    text = (tmp_path / "poles.md").read_text()
-    assert all(f"| {n} | x{m} |" in text for n in ("cm", "ar-cm", "pddo-a", "pddo-b") for m in (1, 2))

@@ -1,28 +1,49 @@
-"""`nctf analyze`: the linear analysis of eq. 3 (sections 3.3-3.4) for a design file.
+"""`nctf analyze`: the linear analysis of eq. 3 (sections 3.3-3.4) for a design file,
+and its check against the nonlinear simulation.
 
-Writes into --out: stability-chart.png (region of (zeta, wn T) with every pole inside
-the unit circle, n = 1, 2, 3 and CM, design point marked), disturbance-response.png
-(|X/F| of CM vs AR-CM against w/wn, Fig. 4c), step-responses.png (linear loops) and
-poles.md (poles, damping, margins of CM / AR-CM / PDDO-A / PDDO-B at default and mass x2).
+Parts (all by default; `--only` picks some), each written into --out as data + figure:
+  poles        closed-loop poles (wn, zeta, |z|), -3 dB bandwidth of T(z) and margins of
+               CM, AR-CM n = 1, 2, 3, PDDO-A, PDDO-B x default / mass x2 / friction x4
+               -> poles.json, poles.md, step-responses.png
+  stability    the (zeta, wn T) region with every pole inside the unit circle, for the
+               design's beta T (and beta T x0.5, x2) -> stability.json, stability-chart.png
+  disturbance  |X/F| against w/wn of CM and AR-CM with the linear NCT (Fig. 4c), at the
+               design's wn and at the 25 rad/s of the paper's caption
+               -> disturbance.json, disturbance-response.png
+  phase-plane  CM and AR-CM 1 mm and 5 mm steps on the (e, e') plane with the NCT and a
+               magnified view of the origin (Figs. 4a/4b) -> phase-plane.json, phase-plane.png
+  agreement    the dominant pole pair against the ring-down (or growth) measured in the
+               simulation with friction switched off, and with it on
+               -> agreement.json, agreement.md, agreement.png
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DESIGN = REPO / "config" / "design" / "sim-default.toml"
 DEFAULT_CONTROLLERS = REPO / "config" / "controllers.toml"
+PARTS = ("poles", "stability", "disturbance", "phase-plane", "agreement")
+#: (law, n): CM, AR-CM with lambda = 1/(n beta), the PDDO laws with their DOB
+LAWS = (("cm", None), ("ar-cm", 1), ("ar-cm", 2), ("ar-cm", 3), ("pddo-a", None), ("pddo-b", None))
+CONDITIONS = ("default", "mass_x2", "friction_x4")
+PAPER_FIG4C_WN_RAD_PER_S = 25.0     # section 3.4: "the used wn is 25 rad/s"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), metavar="PART",
+                        help=f"parts to run (default: all): {', '.join(PARTS)}")
     parser.add_argument("--design", type=Path, default=None,
                         help=f"NCTF design TOML (default: {DEFAULT_DESIGN.relative_to(REPO)} if it exists, else paper_design())")
     parser.add_argument("--controllers", type=Path, default=DEFAULT_CONTROLLERS, help="PDDO parameters TOML")
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--grid", type=int, default=160, help="stability chart grid points per axis")
+    parser.add_argument("--beta-t", type=float, default=None, help="beta T of the stability chart (default: the design's)")
 
 
 def _design(path: Path | None):
@@ -35,132 +56,336 @@ def _design(path: Path | None):
     return paper_design(), "paper_design()"
 
 
-def loops(design, pddo: dict, mass_scales=(1.0, 2.0)):
-    """{(law, mass_scale): LoopAnalysis} for the four laws."""
+def label(law: str, n: int | None) -> str:
+    return f"{law} n={n}" if n is not None else law
+
+
+def make_loop(design, pddo: dict, law: str, n: int | None, condition: str):
     from controller import analysis as an
-    out = {}
-    for ms in mass_scales:
-        plant = an.NOMINAL.with_mass_scale(ms)
-        out[("cm", ms)] = an.nctf_loop_from_design(design, False, plant)
-        out[("ar-cm", ms)] = an.nctf_loop_from_design(design, True, plant)
-        for name, p in pddo.items():
-            out[(name, ms)] = an.pddo_loop(p, plant, name=name)
+    plant = an.CONDITION_PLANTS[condition]
+    if law.startswith("pddo"):
+        return an.pddo_loop(pddo[law], plant, name=law)
+    return an.nctf_loop_from_design(design, law == "ar-cm", plant, n=n)
+
+
+def _num(v: float) -> float | None:
+    """JSON-safe float (nan/inf -> None)."""
+    return float(v) if math.isfinite(v) else None
+
+
+def design_summary(design, source: str) -> dict:
+    from controller.analysis import PERIOD_S
+    return {"source": source, "beta_1_per_s": design.beta_1_per_s, "delta_1_per_s": design.delta_1_per_s,
+            "td_s": design.td_s, "n": design.n, "lambda_s": design.lambda_s, "zeta": design.zeta,
+            "wn_rad_per_s": design.wn_rad_per_s, "wn_t": design.wn_rad_per_s * PERIOD_S,
+            "beta_t": design.beta_1_per_s * PERIOD_S, "kp_a_s_per_m": design.kp_a_s_per_m,
+            "ki_a_per_m": design.ki_a_per_m, "gain_m_per_s2_per_a": design.gain_m_per_s2_per_a}
+
+
+# -- poles -----------------------------------------------------------------------------------------
+def pole_data(design, pddo: dict) -> list[dict]:
+    """One entry per (law, n, condition): poles, dominant pair, bandwidth, margins."""
+    from controller import analysis as an
+    rows = []
+    for condition in CONDITIONS:
+        plant = an.CONDITION_PLANTS[condition]
+        for law, n in LAWS:
+            lp = make_loop(design, pddo, law, n, condition)
+            gm, pm, vm = lp.margins()
+            peak, w_peak = lp.peak_gain()
+            rows.append({
+                "law": law, "n": n, "label": label(law, n), "condition": condition,
+                "plant": {"mass_kg": plant.mass_kg, "force_constant_n_per_a": plant.force_constant_n_per_a,
+                          "viscous_n_s_per_m": plant.viscous_n_s_per_m},
+                "stable": bool(lp.stable), "max_abs_pole": lp.max_abs_pole, "min_damping": lp.min_damping,
+                "bandwidth_rad_per_s": _num(lp.bandwidth_rad_per_s()),
+                "peak_gain_db": _num(20 * math.log10(peak)) if math.isfinite(peak) else None,
+                "peak_gain_at_rad_per_s": _num(w_peak),
+                "gain_margin_db": _num(gm), "phase_margin_deg": _num(pm), "vector_margin": _num(vm),
+                "poles": [{"re": z.real, "im": z.imag, "abs": abs(z), "wn_rad_per_s": _num(wn), "zeta": _num(ze)}
+                          for z, wn, ze in an.pole_table(lp)],
+            })
+    return rows
+
+
+def _f(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def poles_markdown(design: dict, rows: list[dict], command: str) -> str:
+    lines = [
+        "# Poles of the linearised loops (eq. 3 and the PDDO loop with its DOB)", "",
+        f"Design: `{design['source']}` (beta = {design['beta_1_per_s']:g} 1/s, Td = {design['td_s'] * 1e3:.3f} ms, "
+        f"Kp = {design['kp_a_s_per_m']:.2f} A s/m, Ki = {design['ki_a_per_m']:.1f} A/m, zeta = {design['zeta']:g}, "
+        f"wn T = {design['wn_t']:.4f}); AR-CM with lambda = 1/(n beta), the design's n = {design['n']}.",
+        f"Produced by `{command}`. Gains fixed; the plant changed by the condition (mass x2: Kfm and alpha "
+        "halve; friction x4: only its viscous x2 is linear, alpha doubles).",
+        "Bandwidth: the -3 dB frequency of T(z). Margins: loop broken at the plant input, with the one-period "
+        "computation delay; GM < 0 dB: conditionally stable (unstable if the gain *drops* by |GM|); vector "
+        "margin = min |1 + L(e^jwT)|. Dominant pair: the oscillatory pair (zeta < 0.99) of largest |z|. Peak "
+        "abs(T): the resonance of the reference response xr -> x (the NCT block differentiates the error, so "
+        "T(z) has derivative zeros; step commands do not excite them, see controller/laws/base.py).", "",
+        "| law | condition | stable | max abs(z) | smallest zeta | dominant pair wn rad/s, zeta | "
+        "bandwidth rad/s (Hz) | peak abs(T) dB at rad/s | GM dB | PM deg | vector margin |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cx = [p for p in r["poles"] if p["im"] > 0.0 and p["zeta"] is not None and p["zeta"] < 0.99]
+        dom = max(cx, key=lambda p: p["abs"]) if cx else None
+        bw = r["bandwidth_rad_per_s"]
+        dom_s = "-" if dom is None else f"{dom['wn_rad_per_s']:.1f}, {dom['zeta']:.3f}"
+        lines.append(
+            f"| {r['label']} | {r['condition']} | {'yes' if r['stable'] else '**NO**'} | {r['max_abs_pole']:.5f} | "
+            f"{r['min_damping']:.3f} | {dom_s} | "
+            f"{_f(bw, '.1f')} ({_f(bw and bw / (2 * math.pi), '.1f')}) | "
+            f"{_f(r['peak_gain_db'], '+.1f')} at {_f(r['peak_gain_at_rad_per_s'], '.0f')} | {_f(r['gain_margin_db'], '.1f')} | "
+            f"{_f(r['phase_margin_deg'], '.1f')} | {_f(r['vector_margin'], '.3f')} |")
+    lines += ["", "## All poles", ""]
+    for r in rows:
+        lines += [f"**{r['label']}, {r['condition']}**", "", "| z | abs(z) | wn rad/s | zeta |", "|---|---|---|---|"]
+        lines += [f"| {p['re']:.6f}{p['im']:+.6f}j | {p['abs']:.5f} | {_f(p['wn_rad_per_s'], '.2f')} | "
+                  f"{_f(p['zeta'], '.3f')} |" for p in r["poles"]]
+        lines.append("")
+    return "\n".join(lines)
+
+
+# -- stability chart -------------------------------------------------------------------------------
+def stability_data(design, beta_t: float, grid: int) -> dict:
+    """The chart on a (zeta, wn T) grid for CM and n = 1, 2, 3, and the boundary through
+    the design point found by bisection: the least zeta at the design wn T and the
+    largest wn T at the design zeta (also for beta T x0.5 and x2)."""
+    import numpy as np
+
+    from controller import analysis as an
+    zetas = np.linspace(0.02, 2.0, grid)
+    wn_ts = np.linspace(0.0005, 0.1, grid)
+    zeta0, wnt0 = design.zeta, design.wn_rad_per_s * an.PERIOD_S
+    charts = {("cm" if n == 0 else f"ar-cm n={n}"): an.stability_chart(beta_t, n, zetas, wn_ts)
+              for n in (0, 1, 2, 3)}
+
+    def stable(bt: float, n: int, zeta: float, wnt: float) -> bool:
+        return bool(an.stability_chart(bt, n, np.array([zeta]), np.array([wnt]))[0, 0])
+
+    def switch(lo: float, hi: float, f) -> float | None:
+        """Where the boolean f changes on [lo, hi] (bisection; None if f(lo) == f(hi))."""
+        f_lo = f(lo)
+        if f(hi) == f_lo:
+            return None
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) == f_lo else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    boundary = {}
+    for scale in (0.5, 1.0, 2.0):
+        bt = beta_t * scale
+        for n in (0, 1, 2, 3):
+            key = f"beta_t x{scale:g}, " + ("cm" if n == 0 else f"ar-cm n={n}")
+            boundary[key] = {
+                "beta_t": bt, "n": n,
+                "stable_at_design": stable(bt, n, zeta0, wnt0),
+                # the lower zeta branch at the design wn T (zeta above it is stable)
+                "min_zeta_at_design_wn_t": switch(1e-3, 5.0, lambda z: stable(bt, n, z, wnt0)),
+                # the right wn T branch at the design zeta, from the design point outwards
+                "max_wn_t_at_design_zeta": switch(wnt0, 0.5, lambda w: stable(bt, n, zeta0, w)),
+            }
+    # rows of '0'/'1' (zeta index) over wn T: 1 = every pole inside the unit circle
+    charts = {k: ["".join("1" if v else "0" for v in row) for row in g] for k, g in charts.items()}
+    return {"beta_t": beta_t, "alpha_t": an.NOMINAL.alpha_1_per_s * an.PERIOD_S,
+            "design_point": {"zeta": zeta0, "wn_t": wnt0},
+            "zetas": zetas.tolist(), "wn_ts": wn_ts.tolist(), "stable": charts, "boundary": boundary}
+
+
+# -- disturbance response (Fig. 4c) ----------------------------------------------------------------
+def disturbance_data(design) -> dict:
+    """|X/F| [dB re 1 m/N] against w/wn for CM and AR-CM at the design's wn and at the
+    paper's 25 rad/s (same zeta, beta, n; Kp = 2 zeta wn/K, Ki = wn^2/K)."""
+    import dataclasses
+
+    import numpy as np
+
+    from controller import analysis as an
+    ratio = np.logspace(-1, 1, 400)
+    out = {"ratio": ratio.tolist(), "cases": {}}
+    k = design.gain_m_per_s2_per_a
+    for wn in (design.wn_rad_per_s, PAPER_FIG4C_WN_RAD_PER_S):
+        d = dataclasses.replace(design, wn_rad_per_s=wn, kp_a_s_per_m=2 * design.zeta * wn / k,
+                                ki_a_per_m=wn**2 / k)
+        w = ratio * wn
+        m_cm = an.nctf_loop_from_design(d, False).disturbance_magnitude(w)
+        m_ar = an.nctf_loop_from_design(d, True).disturbance_magnitude(w)
+        excess = 20 * np.log10(m_ar / m_cm)
+        above = np.flatnonzero(excess > 1e-9)
+        out["cases"][f"wn={wn:g}"] = {
+            "wn_rad_per_s": wn, "cm_db": (20 * np.log10(m_cm)).tolist(), "ar_cm_db": (20 * np.log10(m_ar)).tolist(),
+            "cm_peak_db": float(20 * np.log10(m_cm.max())), "ar_cm_peak_db": float(20 * np.log10(m_ar.max())),
+            "ar_cm_excess_max_db": float(excess.max()), "ar_cm_excess_at_ratio": float(ratio[excess.argmax()]),
+            "ar_cm_not_above_cm_below_ratio": float(ratio[above[0]]) if above.size else None,
+        }
     return out
 
 
-def poles_markdown(design, source: str, all_loops: dict, command: str) -> str:
-    from controller import analysis as an
+# -- phase plane (Figs. 4a/4b) ---------------------------------------------------------------------
+def phase_plane_data(design, pddo: dict) -> dict:
+    """CM and AR-CM 1 mm and 5 mm steps on the default emulated stage (friction on, no
+    noise), e' by the law's D(z); also with friction off."""
+    import numpy as np
+
+    from controller import linear_check as lc
+    from sim_backend.params import StageParams
+    from tools.report import filtered_derivative
+    runs = {}
+    for friction in (True, False):
+        params = StageParams() if friction else lc.frictionless(StageParams())
+        for height_m in (1e-3, 5e-3):
+            for law in ("cm", "ar-cm"):
+                tr = lc.step_trace(law, params, design, pddo, height_m, 1.8)
+                de = filtered_derivative(tr["e"], 400e-6, design.td_s)
+                x, xr = tr["x"], tr["xr"]
+                os_pct = max(0.0, float(np.max(x - xr[-1])) / height_m * 100.0)
+                runs[f"{law} {height_m * 1e3:g}mm{'' if friction else ' frictionless'}"] = {
+                    "law": law, "height_m": height_m, "friction": friction, "t": tr["t"].tolist(),
+                    "e_m": tr["e"].tolist(), "de_m_per_s": de.tolist(), "overshoot_pct": os_pct,
+                    "max_abs_e_last_0p5s_m": float(np.max(np.abs(tr["e"][tr["t"] >= tr["t"][-1] - 0.5]))),
+                }
+    return {"nct_e_m": list(design.nct_e_m), "nct_de_m_per_s": list(design.nct_de_m_per_s), "runs": runs}
+
+
+# -- linear vs nonlinear ---------------------------------------------------------------------------
+def agreement_data(design, pddo: dict, record_s: float = 3.0) -> list[dict]:
+    """Per (law, n, condition): the predicted dominant pair against the oscillation
+    measured near the origin after a 1 um step (inside the NCT's linear range) and a
+    1 mm step, with friction off, and after a 1 mm step with friction on."""
+    import numpy as np
+
+    from controller import linear_check as lc
+    from sim_backend.params import StageParams
+    linear_range_m = float(design.nct_e_m[1])
+    rows = []
+    for condition in ("default", "mass_x2"):
+        for law, n in LAWS:
+            lp = make_loop(design, pddo, law, n, condition)
+            pred = lc.dominant_pair(lp)
+            row = {"law": law, "n": n, "label": label(law, n), "condition": condition, "stable": bool(lp.stable),
+                   "max_abs_pole": lp.max_abs_pole,
+                   "predicted": None if pred is None else {"sigma_1_per_s": pred.sigma_1_per_s,
+                                                           "omega_rad_per_s": pred.omega_rad_per_s,
+                                                           "zeta": pred.zeta},
+                   "runs": {}}
+            base = StageParams().with_condition(condition)
+            for key, params, height_m, floor_m in (
+                    ("1um frictionless", lc.frictionless(base), 1e-6, 10e-9),
+                    ("1mm frictionless", lc.frictionless(base), 1e-3, 20e-9),
+                    ("1mm friction", base, 1e-3, 20e-9)):
+                tr = lc.step_trace(law, params, design, pddo, height_m, record_s, n)
+                t, e = tr["t"], tr["e"]
+                t0 = lc.settle_window_start(t, e, linear_range_m)
+                m = lc.measure_oscillation(t, e, t0, floor_m=floor_m, ceiling_m=linear_range_m)
+                late = t >= t[-1] - 1.0
+                cycle = lc.measure_oscillation(t, e, t[-1] - 1.0, floor_m=floor_m)   # a limit cycle, any size
+                row["runs"][key] = {
+                    "height_m": height_m, "friction": params.coulomb_scale > 0, "window_from_s": t0,
+                    "measured": None if m is None else {"sigma_1_per_s": m.sigma_1_per_s,
+                                                        "omega_rad_per_s": m.omega_rad_per_s,
+                                                        "n_half_cycles": m.n_peaks, "largest_peak_m": m.amplitude_m},
+                    "last_1s": {"max_abs_e_m": float(np.max(np.abs(e[late]))),
+                                "omega_rad_per_s": None if cycle is None else cycle.omega_rad_per_s,
+                                "n_half_cycles": 0 if cycle is None else cycle.n_peaks},
+                    "overshoot_pct": max(0.0, float(np.max(tr["x"] - tr["xr"][-1])) / height_m * 100.0),
+                }
+            rows.append(row)
+    return rows
+
+
+def _agrees(pred: dict | None, meas: dict | None) -> bool | None:
+    """Measured within 10 % (+0.3 1/s) in sigma and 3 % in w of the prediction."""
+    if pred is None or meas is None:
+        return None
+    ds = abs(meas["sigma_1_per_s"] - pred["sigma_1_per_s"])
+    dw = abs(meas["omega_rad_per_s"] - pred["omega_rad_per_s"])
+    return ds <= 0.1 * abs(pred["sigma_1_per_s"]) + 0.3 and dw <= 0.03 * pred["omega_rad_per_s"]
+
+
+def agreement_markdown(rows: list[dict], linear_range_m: float) -> str:
+    def osc(m):
+        return "-" if m is None else f"{m['sigma_1_per_s']:+.2f}, {m['omega_rad_per_s']:.1f} ({m['n_half_cycles']})"
+
     lines = [
-        "# Poles of the linearised loops (eq. 3 and the PDDO loop)",
-        "",
-        f"Design: `{source}` (beta = {design.beta_1_per_s:g} 1/s, Td = {design.td_s * 1e3:.3f} ms, "
-        f"lambda = {design.lambda_s * 1e3:.3f} ms, Kp = {design.kp_a_s_per_m:.2f} A s/m, "
-        f"Ki = {design.ki_a_per_m:.1f} A/m, zeta = {design.zeta:g}, wn T = {design.wn_rad_per_s * an.PERIOD_S:.4f}).",
-        f"Produced by `{command}`. Gains fixed; the plant mass scaled (Kfm and alpha change).",
-        "Margins: loop broken at the plant input (L includes the 1-period computation delay);",
-        "GM < 0 dB means the loop is conditionally stable (it goes unstable if the gain *drops* by |GM|);",
-        "vector margin = min |1 + L(e^jwT)|.",
-        "",
-        "| law | mass | stable | max abs(z) | smallest zeta | GM dB | PM deg | vector margin |",
-        "|---|---|---|---|---|---|---|---|",
+        "# Linear analysis against the nonlinear simulation, near the origin", "",
+        "sigma [1/s], w [rad/s] of the dominant pole pair z = exp((sigma +- jw) T) of eq. 3, against the same "
+        "measured on the simulated error after a step: a straight-line fit of ln|peak| of successive half-cycles "
+        f"against time, over the half-cycles inside the NCT's linear range ({linear_range_m * 1e6:.2f} um) and "
+        "above 10-20 nm (the interferometer counts are 1.24 nm), from 50 ms after the error first enters that "
+        "range; (k) = number of half-cycles used. sigma > 0: growing. '-': fewer than 4 half-cycles (too "
+        "damped to ring, or the oscillation left the linear range). Simulation: the emulated stage, no noise, "
+        "friction off = Coulomb, static and pre-sliding friction zero (viscous kept).", "",
+        "| law | condition | linear: stable, max abs(z) | predicted sigma, w | 1 um step, friction off | "
+        "agrees | 1 mm step, friction off | max abs(e) last 1 s, friction off | 1 mm step, friction on | "
+        "max abs(e) last 1 s, friction on |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for (name, ms), lp in all_loops.items():
-        gm, pm, sm = lp.margins()
-        lines.append(f"| {name} | x{ms:g} | {'yes' if lp.stable else '**NO**'} | {lp.max_abs_pole:.5f} | "
-                     f"{lp.min_damping:.3f} | {gm:.1f} | {pm:.1f} | {sm:.3f} |")
-    for (name, ms), lp in all_loops.items():
-        lines += ["", f"## {name}, mass x{ms:g}", "", "| z | wn rad/s | zeta |", "|---|---|---|"]
-        for z, wn, zeta in an.pole_table(lp):
-            lines.append(f"| {z.real:.6f}{z.imag:+.6f}j | {wn:.2f} | {zeta:.3f} |")
+    for r in rows:
+        p = r["predicted"]
+        ru = r["runs"]
+        ag = _agrees(p, ru["1um frictionless"]["measured"])
+        p_s = "-" if p is None else f"{p['sigma_1_per_s']:+.2f}, {p['omega_rad_per_s']:.1f}"
+        lines.append(
+            f"| {r['label']} | {r['condition']} | {'yes' if r['stable'] else '**NO**'}, {r['max_abs_pole']:.5f} | "
+            f"{p_s} | "
+            f"{osc(ru['1um frictionless']['measured'])} | {'-' if ag is None else ('yes' if ag else '**no**')} | "
+            f"{osc(ru['1mm frictionless']['measured'])} | "
+            f"{ru['1mm frictionless']['last_1s']['max_abs_e_m'] * 1e9:.1f} nm | "
+            f"{osc(ru['1mm friction']['measured'])} | {ru['1mm friction']['last_1s']['max_abs_e_m'] * 1e9:.1f} nm |")
     return "\n".join(lines) + "\n"
 
 
+# -- command ---------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    import control
-
-    from controller import analysis as an
+    from controller.analysis import PERIOD_S
     from controller.laws.pddo import load_pddo_all
+    from tools import analysis_figures as fig
 
     design, source = _design(args.design)
     pddo = load_pddo_all(args.controllers)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    t = an.PERIOD_S
-    beta_t = design.beta_1_per_s * t
-    wnt0 = design.wn_rad_per_s * t
+    command = "nctf analyze " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"nctf analyze --out {out}"
+    summary = design_summary(design, source)
+    meta = {"command": command, "design": summary, "period_s": PERIOD_S}
 
-    # 1. stability chart (section 3.3)
-    zetas = np.linspace(0.02, 2.0, args.grid)
-    wnts = np.linspace(0.0005, 0.1, args.grid)
-    fig, ax = plt.subplots(figsize=(7, 5))
-    styles = {0: ("k", "CM"), 1: ("tab:red", "AR-CM n=1"), 2: ("tab:orange", "AR-CM n=2"), 3: ("tab:blue", "AR-CM n=3")}
-    for n, (col, label) in styles.items():
-        grid = an.stability_chart(beta_t, n, zetas, wnts)
-        ax.contour(wnts, zetas, grid.astype(float), levels=[0.5], colors=col)
-        ax.plot([], [], color=col, label=label)
-    ax.plot([wnt0], [design.zeta], "k*", ms=12, label=f"design (wnT={wnt0:.4f}, zeta={design.zeta:g})")
-    ax.set_xlabel("wn T")
-    ax.set_ylabel("zeta")
-    ax.set_title(f"Stability boundary of eq. 3 (stable inside: above the lower branch, left of the right one)\n"
-                 f"beta T = {beta_t:.3f}, delta = beta, Td = 1/(2 beta), lambda beta = 1/n", fontsize=9)
-    ax.legend(fontsize=8)
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "stability-chart.png", dpi=120)
-    plt.close(fig)
+    def dump(name: str, data) -> None:
+        (out / name).write_text(json.dumps({"meta": meta, "data": data}, indent=1, allow_nan=False) + "\n")
 
-    # 2. disturbance response (Fig. 4c)
-    ratio = np.logspace(-1, 1, 400)
-    w = ratio * design.wn_rad_per_s
-    cm = an.nctf_loop_from_design(design, False)
-    ar = an.nctf_loop_from_design(design, True)
-    m_cm, m_ar = cm.disturbance_magnitude(w), ar.disturbance_magnitude(w)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.semilogx(ratio, 20 * np.log10(m_cm), "k--", label="CM NCTF")
-    ax.semilogx(ratio, 20 * np.log10(m_ar), "tab:blue", label="AR-CM NCTF")
-    ax.set_xlabel(f"w / wn  (wn = {design.wn_rad_per_s:g} rad/s)")
-    ax.set_ylabel("|X/F|  [dB re 1 m/N]")
-    ax.set_title("Disturbance force -> displacement, linear NCT (Fig. 4c)")
-    ax.legend()
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "disturbance-response.png", dpi=120)
-    plt.close(fig)
-    excess_db = 20 * np.log10(m_ar / m_cm)
-
-    # 3. step responses of the linear loops
-    all_loops = loops(design, pddo)
-    tt = np.arange(0.0, 1.0, t)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
-    for ax, ms in zip(axes, (1.0, 2.0)):
-        for name in ("cm", "ar-cm", *pddo):
-            resp = control.step_response(all_loops[(name, ms)].closed_loop, T=tt)
-            y = np.squeeze(resp.outputs)
-            ax.plot(tt, np.clip(y, -1.0, 3.0), label=name)
-        ax.set_title(f"linear step responses, mass x{ms:g} (clipped to [-1, 3])")
-        ax.set_xlabel("t [s]")
-        ax.grid(True, alpha=0.3)
-        ax.legend()
-    axes[0].set_ylabel("x / xr")
-    fig.tight_layout()
-    fig.savefig(out / "step-responses.png", dpi=120)
-    plt.close(fig)
-
-    # 4. poles.md
-    command = "nctf analyze " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "nctf analyze --out " + str(out)
-    text = poles_markdown(design, source, all_loops, command)
-    text += ("\n## Disturbance response (Fig. 4c)\n\n"
-             f"Peak |X/F|: CM {20 * np.log10(m_cm.max()):.1f} dB, AR-CM {20 * np.log10(m_ar.max()):.1f} dB re 1 m/N. "
-             f"Largest AR-CM excess over CM on w/wn in [0.1, 10]: {excess_db.max():+.2f} dB at w/wn = "
-             f"{ratio[excess_db.argmax()]:.2f}" + (
-                 f"; AR-CM <= CM for w/wn < {ratio[np.argmax(excess_db > 0)]:.2f}.\n" if (excess_db > 0).any()
-                 else "; AR-CM <= CM everywhere.\n"))
-    (out / "poles.md").write_text(text)
-    print(text)
+    if "poles" in args.only:
+        rows = pole_data(design, pddo)
+        dump("poles.json", rows)
+        (out / "poles.md").write_text(poles_markdown(summary, rows, command))
+        fig.step_responses(out, design, pddo)
+        print(f"poles: {len(rows)} loops -> {out / 'poles.md'}")
+    if "stability" in args.only:
+        beta_t = args.beta_t if args.beta_t is not None else design.beta_1_per_s * PERIOD_S
+        data = stability_data(design, beta_t, args.grid)
+        dump("stability.json", data)
+        fig.stability_chart(out, data)
+        print(f"stability: beta T = {beta_t:.4f} -> {out / 'stability-chart.png'}")
+    if "disturbance" in args.only:
+        data = disturbance_data(design)
+        dump("disturbance.json", data)
+        fig.disturbance(out, data)
+        print(f"disturbance: -> {out / 'disturbance-response.png'}")
+    if "phase-plane" in args.only:
+        data = phase_plane_data(design, pddo)
+        dump("phase-plane.json", data | {
+            "runs": {k: {kk: vv for kk, vv in r.items() if kk not in ("t", "e_m", "de_m_per_s")}
+                     for k, r in data["runs"].items()}})
+        fig.phase_plane(out, data)
+        print(f"phase plane: -> {out / 'phase-plane.png'}")
+    if "agreement" in args.only:
+        rows = agreement_data(design, pddo)
+        dump("agreement.json", rows)
+        (out / "agreement.md").write_text(agreement_markdown(rows, float(design.nct_e_m[1])))
+        fig.agreement(out, design, pddo, rows)
+        print(f"agreement: {len(rows)} loops -> {out / 'agreement.md'}")
     return 0
 
 
