@@ -188,6 +188,8 @@ def stability_data(design, beta_t: float, grid: int) -> dict:
                 "min_zeta_at_design_wn_t": switch(1e-3, 5.0, lambda z: stable(bt, n, z, wnt0)),
                 # the right wn T branch at the design zeta, from the design point outwards
                 "max_wn_t_at_design_zeta": switch(wnt0, 0.5, lambda w: stable(bt, n, zeta0, w)),
+                # section 3.4 prints wn T = 0.183 (read as a misprint of 0.0183)
+                "stable_at_printed_wn_t_0p183": stable(bt, n, zeta0, 0.183),
             }
     # rows of '0'/'1' (zeta index) over wn T: 1 = every pole inside the unit circle
     charts = {k: ["".join("1" if v else "0" for v in row) for row in g] for k, g in charts.items()}

@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "design": ("tools.design", "run the open-loop experiment and build the NCTF design (section 3.2)"),
     "analyze": ("tools.analyze", "linear analysis: stability chart, poles, disturbance response (eq. 3)"),
     "experiment": ("tools.experiment", "reproduce the paper's experiments on the emulated stage"),
-    "report": ("tools.report", "write report.md and figures from an experiment directory"),
+    "report": ("tools.paper_report", "one report beside the paper: experiment results + linear analysis (md, html)"),
     "bench": ("tools.bench", "benchmarks: law step cost, simulation speed, loop timing, drivers"),
     "serve": ("tools.serve", "run the real-time controller service"),
     "client": ("tools.client", "command a running service"),
