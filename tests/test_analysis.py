@@ -177,3 +177,26 @@ def test_pddo_law_follows_the_analysed_loop(pddo, name):
     lp = an.pddo_loop(pddo[name])
     ref = np.squeeze(control.step_response(lp.closed_loop, T=np.arange(n) * T).outputs)
     np.testing.assert_allclose(sim, ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("accel_reference", [False, True])
+@pytest.mark.parametrize("plant", [an.NOMINAL, X2], ids=["nominal", "mass_x2"])
+def test_python_control_block_algebra_gives_the_same_loop(design, accel_reference, plant):
+    """eq. 3 built from python-control blocks (c2d ZOH plant, tf algebra, feedback):
+    the same poles once its cancelled/duplicated D(z) factors are removed (minreal),
+    the same slowest pole and the same step response."""
+    t = an.PERIOD_S
+    d = control.tf([1.0, -1.0], [t + design.td_s, -design.td_s], t)
+    lam = design.lambda_s if accel_reference else 0.0
+    gn = design.beta_1_per_s + d + lam * d * (design.delta_1_per_s + d)
+    gc = control.tf([design.kp_a_s_per_m + design.ki_a_per_m * t, -design.kp_a_s_per_m], [1.0, -1.0], t)
+    gp = control.c2d(control.tf([plant.kfm], [1.0, plant.alpha_1_per_s, 0.0]), t, "zoh")
+    cl = control.minreal(control.feedback(control.tf([1.0], [1.0, 0.0], t) * gn * gc * gp, 1), verbose=False)
+    ours = an.nctf_loop_from_design(design, accel_reference, plant)
+    theirs = np.asarray(cl.poles())
+    assert np.max(np.abs(theirs)) == pytest.approx(ours.max_abs_pole, abs=1e-7)   # minreal rounding: 1e-9
+    for p in theirs:                      # every library pole is one of ours
+        assert np.min(np.abs(ours.poles - p)) < 1e-6
+    k = np.arange(0.0, 0.5, t)
+    np.testing.assert_allclose(np.squeeze(control.step_response(cl, T=k).outputs),
+                               np.squeeze(control.step_response(ours.closed_loop, T=k).outputs), atol=1e-6)
