@@ -109,3 +109,12 @@ def test_committed_analysis_is_current():
     for a, b in zip(now, committed):
         assert a["max_abs_pole"] == pytest.approx(b["max_abs_pole"], abs=1e-9), a["label"]
         assert (a["bandwidth_rad_per_s"] or 0.0) == pytest.approx(b["bandwidth_rad_per_s"] or 0.0, rel=1e-6)
+
+
+def test_without_analysis_dir_the_report_runs_the_analysis(tmp_path):
+    out = tmp_path / "rep"
+    assert _run(["--out", str(out)]) == 0
+    assert (out / "analysis" / "poles.json").is_file() and (out / "analysis" / "agreement.png").is_file()
+    text = (out / "report.md").read_text()
+    assert "## What the analysis says about the paper's choices" in text
+    assert "(figure not available)" not in text

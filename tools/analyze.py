@@ -351,7 +351,8 @@ def run(args: argparse.Namespace) -> int:
     pddo = load_pddo_all(args.controllers)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    command = "nctf analyze " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"nctf analyze --out {out}"
+    invoked = len(sys.argv) > 2 and sys.argv[1] == "analyze"      # not when run by `nctf report`
+    command = "nctf analyze " + " ".join(sys.argv[2:]) if invoked else f"nctf analyze --out {out}"
     summary = design_summary(design, source)
     meta = {"command": command, "design": summary, "period_s": PERIOD_S}
 

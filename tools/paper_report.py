@@ -514,7 +514,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"nctf report: {an_dir} lacks {', '.join(missing)}; run `nctf analyze --out {an_dir}`", file=sys.stderr)
         return 2
     paper_path = args.paper if args.paper is not None else xr.find_paper_toml()
-    command = "nctf report " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"nctf report --out {args.out}"
+    invoked = len(sys.argv) > 2 and sys.argv[1] == "report"
+    command = "nctf report " + " ".join(sys.argv[2:]) if invoked else f"nctf report --out {args.out}"
     path = write(args.out, results_dir, an_dir, args.design or DEFAULT_DESIGN, paper_path, command)
     print(f"wrote {path} and {path.with_suffix('.html')}")
     return 0
