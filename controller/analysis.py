@@ -233,8 +233,15 @@ def nctf_loop_from_design(design: NctfDesign, accel_reference: bool, plant: Plan
 def stability_chart(beta_t: float, n: int, zetas: np.ndarray, wn_ts: np.ndarray,
                     alpha_t: float = NOMINAL.alpha_1_per_s * PERIOD_S) -> np.ndarray:
     """Boolean grid [len(zetas), len(wn_ts)]: True where every pole of eq. 3 lies inside
-    the unit circle, with delta = beta, Td = 1/(2 beta), lambda beta = 1/n (n = 0: CM)
-    and Kp = 2 zeta wn/K, Ki = wn^2/K designed with the plant's K (so K cancels).
+    the unit circle (see pole_radius_chart)."""
+    return pole_radius_chart(beta_t, n, zetas, wn_ts, alpha_t) < 1.0
+
+
+def pole_radius_chart(beta_t: float, n: int, zetas: np.ndarray, wn_ts: np.ndarray,
+                      alpha_t: float = NOMINAL.alpha_1_per_s * PERIOD_S) -> np.ndarray:
+    """Largest pole magnitude of eq. 3 on a grid [len(zetas), len(wn_ts)], with
+    delta = beta, Td = 1/(2 beta), lambda beta = 1/n (n = 0: CM) and Kp = 2 zeta wn/K,
+    Ki = wn^2/K designed with the plant's K (so K cancels).
 
     The characteristic polynomial is linear in (Kp, Ki T): den_L + Kp A1 + Ki T A2, so
     the grid is one stacked companion-matrix eigenvalue problem."""
@@ -259,7 +266,7 @@ def stability_chart(beta_t: float, n: int, zetas: np.ndarray, wn_ts: np.ndarray,
     comp[:, 0, :] = -c[:, 1:]
     comp[:, np.arange(1, deg), np.arange(deg - 1)] = 1.0
     rho = np.max(np.abs(np.linalg.eigvals(comp)), axis=1)
-    return (rho < 1.0).reshape(zg.shape)
+    return rho.reshape(zg.shape)
 
 
 # -- PDDO ------------------------------------------------------------------------------

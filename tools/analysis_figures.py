@@ -46,16 +46,15 @@ def chart_mask(rows: list[str]) -> np.ndarray:
 
 def stability_chart(out: Path, data: dict) -> None:
     wn_ts, zetas = np.asarray(data["wn_ts"]), np.asarray(data["zetas"])
-    data = data | {"stable": {k: chart_mask(v) for k, v in data["stable"].items()}}
+    # contour the largest pole magnitude at 1 where it is there (smooth), else the mask
+    fields = data.get("_pole_radius") or {k: 1.5 - chart_mask(v) for k, v in data["stable"].items()}
     d = data["design_point"]
     fig, ax = plt.subplots(figsize=(7.5, 5.2))
-    for key, grid in data["stable"].items():
+    for key, rho in fields.items():
         col, lab = NCTF_STYLE[key]
-        g = np.asarray(grid, float)
-        ax.contour(wn_ts, zetas, g, levels=[0.5], colors=col, linewidths=1.3)
+        ax.contour(wn_ts, zetas, rho, levels=[1.0], colors=col, linewidths=1.3)
         ax.plot([], [], color=col, label=f"{lab}: stable inside")
-    ax.contourf(wn_ts, zetas, np.asarray(data["stable"]["ar-cm n=3"], float), levels=[0.5, 1.5],
-                colors=["tab:blue"], alpha=0.08)
+    ax.contourf(wn_ts, zetas, fields["ar-cm n=3"], levels=[0.0, 1.0], colors=["tab:blue"], alpha=0.08)
     ax.plot([d["wn_t"]], [d["zeta"]], "k*", ms=12, label=f"design: wn T = {d['wn_t']:.4f}, zeta = {d['zeta']:g}")
     ax.set(xlabel="wn T", ylabel="zeta", xlim=(0.0, float(wn_ts[-1])), ylim=(0.0, float(zetas[-1])))
     ax.set_title(f"Stability chart of eq. 3: every pole inside the unit circle\nbeta T = {data['beta_t']:.4f}, "
@@ -64,8 +63,8 @@ def stability_chart(out: Path, data: dict) -> None:
     ax.grid(alpha=0.3)
     # magnified view of the design point
     ins = ax.inset_axes([0.07, 0.56, 0.3, 0.38])
-    for key, grid in data["stable"].items():
-        ins.contour(wn_ts, zetas, np.asarray(grid, float), levels=[0.5], colors=NCTF_STYLE[key][0], linewidths=1.0)
+    for key, rho in fields.items():
+        ins.contour(wn_ts, zetas, rho, levels=[1.0], colors=NCTF_STYLE[key][0], linewidths=1.0)
     ins.plot([d["wn_t"]], [d["zeta"]], "k*", ms=9)
     ins.set(xlim=(0.0, 3 * d["wn_t"]), ylim=(0.0, 2 * d["zeta"]))
     ins.tick_params(labelsize=7)

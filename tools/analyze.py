@@ -160,8 +160,9 @@ def stability_data(design, beta_t: float, grid: int) -> dict:
     zetas = np.linspace(0.02, 2.0, grid)
     wn_ts = np.linspace(0.0005, 0.1, grid)
     zeta0, wnt0 = design.zeta, design.wn_rad_per_s * an.PERIOD_S
-    charts = {("cm" if n == 0 else f"ar-cm n={n}"): an.stability_chart(beta_t, n, zetas, wn_ts)
+    radius = {("cm" if n == 0 else f"ar-cm n={n}"): an.pole_radius_chart(beta_t, n, zetas, wn_ts)
               for n in (0, 1, 2, 3)}
+    charts = {k: r < 1.0 for k, r in radius.items()}
 
     def stable(bt: float, n: int, zeta: float, wnt: float) -> bool:
         return bool(an.stability_chart(bt, n, np.array([zeta]), np.array([wnt]))[0, 0])
@@ -195,7 +196,8 @@ def stability_data(design, beta_t: float, grid: int) -> dict:
     charts = {k: ["".join("1" if v else "0" for v in row) for row in g] for k, g in charts.items()}
     return {"beta_t": beta_t, "alpha_t": an.NOMINAL.alpha_1_per_s * an.PERIOD_S,
             "design_point": {"zeta": zeta0, "wn_t": wnt0},
-            "zetas": zetas.tolist(), "wn_ts": wn_ts.tolist(), "stable": charts, "boundary": boundary}
+            "zetas": zetas.tolist(), "wn_ts": wn_ts.tolist(), "stable": charts, "boundary": boundary,
+            "_pole_radius": radius}       # for the figure's contours; not written (large)
 
 
 # -- disturbance response (Fig. 4c) ----------------------------------------------------------------
@@ -368,7 +370,7 @@ def run(args: argparse.Namespace) -> int:
     if "stability" in args.only:
         beta_t = args.beta_t if args.beta_t is not None else design.beta_1_per_s * PERIOD_S
         data = stability_data(design, beta_t, args.grid)
-        dump("stability.json", data)
+        dump("stability.json", {k: v for k, v in data.items() if not k.startswith("_")})
         fig.stability_chart(out, data)
         print(f"stability: beta T = {beta_t:.4f} -> {out / 'stability-chart.png'}")
     if "disturbance" in args.only:
