@@ -118,36 +118,34 @@ def phase_plane(out: Path, data: dict) -> None:
     _save(fig, out / "phase-plane.png")
 
 
-def agreement(out: Path, design, pddo: dict, rows: list[dict]) -> None:
-    """e(t) near the origin after a 1 mm step, friction off and on, with the envelope
-    exp(sigma t) of the predicted dominant pair, for the lightly damped loops."""
-    from controller import linear_check as lc
-    from sim_backend.params import StageParams
-    cases = [("cm", None, "default"), ("cm", None, "mass_x2"), ("ar-cm", design.n, "default"),
-             ("ar-cm", design.n, "mass_x2")]
-    by_key = {(r["law"], r["n"], r["condition"]): r for r in rows}
+def agreement(out: Path, design, rows: list[dict], traces: dict) -> None:
+    """e(t) near the origin after a 1 mm step, friction off and on (the traces the
+    agreement part measured), with the envelope exp(sigma t) of the predicted dominant
+    pair, for CM and the design's AR-CM at default and mass x2."""
+    by_key = {(r["label"], r["condition"]): r for r in rows}
+    ar = f"ar-cm n={design.n}"
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
-    for ax, (law, n, cond) in zip(axes.ravel(), cases):
-        r = by_key[(law, n, cond)]
-        base = StageParams().with_condition(cond)
-        for params, colour, lab in ((lc.frictionless(base), "C3", "friction off"), (base, "C0", "friction on")):
-            tr = lc.step_trace(law, params, design, pddo, 1e-3, 3.0, n)
-            ax.plot(tr["t"], tr["e"] * 1e6, color=colour, lw=0.7, label=lab)
+    linear_range_m = float(design.nct_e_m[1])
+    for ax, (lab, cond) in zip(axes.ravel(), (("cm", "default"), ("cm", "mass_x2"), (ar, "default"), (ar, "mass_x2"))):
+        r = by_key[(lab, cond)]
+        for key, colour, what in (("1mm frictionless", "C3", "friction off"), ("1mm friction", "C0", "friction on")):
+            t, e = traces[(lab, cond, key)]
+            ax.plot(t, e * 1e6, color=colour, lw=0.7, label=what)
         p, m = r["predicted"], r["runs"]["1mm frictionless"]["measured"]
         if p is not None and m is not None:
             t0 = r["runs"]["1mm frictionless"]["window_from_s"]
             tt = np.linspace(t0, 3.0, 300)
-            a0 = m["largest_peak_m"] if p["sigma_1_per_s"] > 0 else m["largest_peak_m"]
-            env = a0 * np.exp(p["sigma_1_per_s"] * (tt - (t0 if p["sigma_1_per_s"] < 0 else tt[-1])))
-            env = np.minimum(env, 10 * a0)
+            # anchored at the largest measured peak: the start of a decay, the end of a growth
+            anchor = t0 if p["sigma_1_per_s"] < 0 else tt[-1]
+            env = np.minimum(m["largest_peak_m"] * np.exp(p["sigma_1_per_s"] * (tt - anchor)), 10 * m["largest_peak_m"])
             ax.plot(tt, env * 1e6, "k--", lw=0.8, label=f"linear: exp({p['sigma_1_per_s']:+.2f} t)")
             ax.plot(tt, -env * 1e6, "k--", lw=0.8)
-        lim = max(2.0 * float(design.nct_e_m[1]), 1.2 * r["runs"]["1mm frictionless"]["last_1s"]["max_abs_e_m"])
+        lim = max(2.0 * linear_range_m, 1.2 * r["runs"]["1mm frictionless"]["last_1s"]["max_abs_e_m"])
         ax.set(ylim=(-lim * 1e6, lim * 1e6), xlim=(0.0, 3.0), xlabel="t, s", ylabel="e, um",
-               title=f"{r['label']}, {cond}: linear {'stable' if r['stable'] else 'UNSTABLE'}, "
+               title=f"{lab}, {cond}: linear {'stable' if r['stable'] else 'UNSTABLE'}, "
                      f"max abs(z) = {r['max_abs_pole']:.5f}")
         ax.title.set_fontsize(9)
-        ax.axhspan(-float(design.nct_e_m[1]) * 1e6, float(design.nct_e_m[1]) * 1e6, color="0.93", zorder=0)
+        ax.axhspan(-linear_range_m * 1e6, linear_range_m * 1e6, color="0.93", zorder=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
     fig.suptitle("1 mm step, error near the origin: simulation (friction off / on) and the linear prediction; "

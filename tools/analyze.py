@@ -86,6 +86,7 @@ def design_summary(design, source: str) -> dict:
 def pole_data(design, pddo: dict) -> list[dict]:
     """One entry per (law, n, condition): poles, dominant pair, bandwidth, margins."""
     from controller import analysis as an
+    from controller import linear_check as lc
     rows = []
     for condition in CONDITIONS:
         plant = an.CONDITION_PLANTS[condition]
@@ -93,6 +94,7 @@ def pole_data(design, pddo: dict) -> list[dict]:
             lp = make_loop(design, pddo, law, n, condition)
             gm, pm, vm = lp.margins()
             peak, w_peak = lp.peak_gain()
+            pair = lc.dominant_pair(lp)
             rows.append({
                 "law": law, "n": n, "label": label(law, n), "condition": condition,
                 "plant": {"mass_kg": plant.mass_kg, "force_constant_n_per_a": plant.force_constant_n_per_a,
@@ -102,10 +104,18 @@ def pole_data(design, pddo: dict) -> list[dict]:
                 "peak_gain_db": _num(20 * math.log10(peak)) if math.isfinite(peak) else None,
                 "peak_gain_at_rad_per_s": _num(w_peak),
                 "gain_margin_db": _num(gm), "phase_margin_deg": _num(pm), "vector_margin": _num(vm),
+                "dominant_pair": None if pair is None else {
+                    "wn_rad_per_s": math.hypot(pair.sigma_1_per_s, pair.omega_rad_per_s), "zeta": pair.zeta},
                 "poles": [{"re": z.real, "im": z.imag, "abs": abs(z), "wn_rad_per_s": _num(wn), "zeta": _num(ze)}
                           for z, wn, ze in an.pole_table(lp)],
             })
     return rows
+
+
+def dominant_text(row: dict) -> str:
+    """'wn, zeta' of a pole row's dominant oscillatory pair, '-' if it has none."""
+    d = row["dominant_pair"]
+    return "-" if d is None else f"{d['wn_rad_per_s']:.1f}, {d['zeta']:.3f}"
 
 
 def _f(v, spec: str) -> str:
@@ -130,10 +140,8 @@ def poles_markdown(design: dict, rows: list[dict], command: str) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        cx = [p for p in r["poles"] if p["im"] > 0.0 and p["zeta"] is not None and p["zeta"] < 0.99]
-        dom = max(cx, key=lambda p: p["abs"]) if cx else None
         bw = r["bandwidth_rad_per_s"]
-        dom_s = "-" if dom is None else f"{dom['wn_rad_per_s']:.1f}, {dom['zeta']:.3f}"
+        dom_s = dominant_text(r)
         lines.append(
             f"| {r['label']} | {r['condition']} | {'yes' if r['stable'] else '**NO**'} | {r['max_abs_pole']:.5f} | "
             f"{r['min_damping']:.3f} | {dom_s} | "
@@ -256,16 +264,17 @@ def phase_plane_data(design, pddo: dict) -> dict:
 
 
 # -- linear vs nonlinear ---------------------------------------------------------------------------
-def agreement_data(design, pddo: dict, record_s: float = 3.0) -> list[dict]:
+def agreement_data(design, pddo: dict, record_s: float = 3.0) -> tuple[list[dict], dict]:
     """Per (law, n, condition): the predicted dominant pair against the oscillation
     measured near the origin after a 1 um step (inside the NCT's linear range) and a
-    1 mm step, with friction off, and after a 1 mm step with friction on."""
+    1 mm step, with friction off, and after a 1 mm step with friction on. Also returns
+    the 1 mm traces {(label, condition, run key): (t, e)} for the figure."""
     import numpy as np
 
     from controller import linear_check as lc
     from sim_backend.params import StageParams
     linear_range_m = float(design.nct_e_m[1])
-    rows = []
+    rows, traces = [], {}
     for condition in ("default", "mass_x2"):
         for law, n in LAWS:
             lp = make_loop(design, pddo, law, n, condition)
@@ -283,6 +292,8 @@ def agreement_data(design, pddo: dict, record_s: float = 3.0) -> list[dict]:
                     ("1mm friction", base, 1e-3, 20e-9)):
                 tr = lc.step_trace(law, params, design, pddo, height_m, record_s, n)
                 t, e = tr["t"], tr["e"]
+                if height_m == 1e-3:
+                    traces[(label(law, n), condition, key)] = (t, e)
                 t0 = lc.settle_window_start(t, e, linear_range_m)
                 m = lc.measure_oscillation(t, e, t0, floor_m=floor_m, ceiling_m=linear_range_m)
                 late = t >= t[-1] - 1.0
@@ -298,10 +309,10 @@ def agreement_data(design, pddo: dict, record_s: float = 3.0) -> list[dict]:
                     "overshoot_pct": max(0.0, float(np.max(tr["x"] - tr["xr"][-1])) / height_m * 100.0),
                 }
             rows.append(row)
-    return rows
+    return rows, traces
 
 
-def _agrees(pred: dict | None, meas: dict | None) -> bool | None:
+def agrees(pred: dict | None, meas: dict | None) -> bool | None:
     """Measured within 10 % (+0.3 1/s) in sigma and 3 % in w of the prediction."""
     if pred is None or meas is None:
         return None
@@ -331,7 +342,7 @@ def agreement_markdown(rows: list[dict], linear_range_m: float) -> str:
     for r in rows:
         p = r["predicted"]
         ru = r["runs"]
-        ag = _agrees(p, ru["1um frictionless"]["measured"])
+        ag = agrees(p, ru["1um frictionless"]["measured"])
         p_s = "-" if p is None else f"{p['sigma_1_per_s']:+.2f}, {p['omega_rad_per_s']:.1f}"
         lines.append(
             f"| {r['label']} | {r['condition']} | {'yes' if r['stable'] else '**NO**'}, {r['max_abs_pole']:.5f} | "
@@ -386,10 +397,10 @@ def run(args: argparse.Namespace) -> int:
         fig.phase_plane(out, data)
         print(f"phase plane: -> {out / 'phase-plane.png'}")
     if "agreement" in args.only:
-        rows = agreement_data(design, pddo)
+        rows, traces = agreement_data(design, pddo)
         dump("agreement.json", rows)
         (out / "agreement.md").write_text(agreement_markdown(rows, float(design.nct_e_m[1])))
-        fig.agreement(out, design, pddo, rows)
+        fig.agreement(out, design, rows, traces)
         print(f"agreement: {len(rows)} loops -> {out / 'agreement.md'}")
     return 0
 

@@ -16,6 +16,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+from tools import analyze
 from tools import report as xr   # the experiment tables, claims and figure helpers
 
 REPO = Path(__file__).resolve().parents[1]
@@ -98,8 +99,7 @@ def section_summary(results: dict, record_s: dict, poles: list[dict], agr: list[
 
 
 def _agrees_row(r: dict) -> bool:
-    from tools.analyze import _agrees
-    return bool(_agrees(r["predicted"], r["runs"]["1um frictionless"]["measured"]))
+    return bool(analyze.agrees(r["predicted"], r["runs"]["1um frictionless"]["measured"]))
 
 
 def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
@@ -201,10 +201,8 @@ def section_stability(stab: dict, poles: list[dict], figdir: Path, an_dir: Path)
               "`analysis/poles.md`, data in `analysis/poles.json`):", ""]
     rows = []
     for r in poles:
-        cx = [p for p in r["poles"] if p["im"] > 0 and p["zeta"] is not None and p["zeta"] < 0.99]
-        dom = max(cx, key=lambda p: p["abs"]) if cx else None
         rows.append([r["label"], r["condition"], "yes" if r["stable"] else "**NO**", f"{r['max_abs_pole']:.5f}",
-                     f"{r['min_damping']:.3f}", "-" if dom is None else f"{dom['wn_rad_per_s']:.1f}, {dom['zeta']:.3f}",
+                     f"{r['min_damping']:.3f}", analyze.dominant_text(r),
                      _g(r["bandwidth_rad_per_s"], ".1f"), _g(r["peak_gain_db"], "+.1f"),
                      _g(r["phase_margin_deg"], ".1f")])
     lines += xr._md_table(["law", "condition", "stable", "max abs(z)", "least zeta", "dominant pair wn rad/s, zeta",
@@ -501,7 +499,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     an_dir = args.analysis
     if an_dir is None:
-        from tools import analyze
         an_dir = args.out / "analysis"
         parser = argparse.ArgumentParser()
         analyze.add_arguments(parser)
