@@ -10,6 +10,7 @@ beyond the last point the last value is held (a speed / deceleration limit).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -18,6 +19,11 @@ from pathlib import Path
 from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
+
+
+def pi_gains(zeta: float, wn_rad_per_s: float, k_m_per_s2_per_a: float) -> tuple[float, float]:
+    """(Kp [A s/m], Ki [A/m]) = (2 zeta wn / K, wn^2 / K), eq. 3's Gc."""
+    return 2.0 * zeta * wn_rad_per_s / k_m_per_s2_per_a, wn_rad_per_s ** 2 / k_m_per_s2_per_a
 
 
 @dataclass(frozen=True)
@@ -38,6 +44,15 @@ class NctfDesign:
     delta_dde_m_per_s2: list[float] = field(default_factory=list)
     #: how this file was made (command line, backend, date) - informative only
     source: str = ""
+
+    def with_n(self, n: int) -> "NctfDesign":
+        """The design with lambda = 1/(n beta) (section 3.2 IV)."""
+        return dataclasses.replace(self, n=n, lambda_s=1.0 / (n * self.beta_1_per_s))
+
+    def with_wn(self, wn_rad_per_s: float) -> "NctfDesign":
+        """The design with another PI natural frequency, gains re-derived (eq. 3's Gc)."""
+        kp, ki = pi_gains(self.zeta, wn_rad_per_s, self.gain_m_per_s2_per_a)
+        return dataclasses.replace(self, wn_rad_per_s=wn_rad_per_s, kp_a_s_per_m=kp, ki_a_per_m=ki)
 
     def __post_init__(self) -> None:
         for xs_name, ys_name in (("nct_e_m", "nct_de_m_per_s"), ("delta_de_m_per_s", "delta_dde_m_per_s2")):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from controller.design_data import NctfDesign
+from controller.design_data import NctfDesign, pi_gains
 from hal.errors import DesignError
 
 
@@ -227,10 +227,11 @@ def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray
     delta = beta_1_per_s  # section 3.2 II: same inclination as the NCT
     d_de, d_dde = build_delta_block(nct_e, nct_de, delta, speed, decel)
     k = ident.gain_m_per_s2_per_a
+    kp, ki = pi_gains(zeta, wn_rad_per_s, k)
     design = NctfDesign(
         beta_1_per_s=beta_1_per_s, delta_1_per_s=delta, td_s=1.0 / (2.0 * beta_1_per_s), n=n,
         lambda_s=1.0 / (n * beta_1_per_s), zeta=zeta, wn_rad_per_s=wn_rad_per_s, gain_m_per_s2_per_a=k,
-        kp_a_s_per_m=2.0 * zeta * wn_rad_per_s / k, ki_a_per_m=wn_rad_per_s ** 2 / k,
+        kp_a_s_per_m=kp, ki_a_per_m=ki,
         nct_e_m=nct_e, nct_de_m_per_s=nct_de, delta_de_m_per_s=d_de, delta_dde_m_per_s2=d_dde, source=source)
     info = {"identified": ident, "e_l_m": e_l, "s_m": s, "speed_m_per_s": speed, "decel_m_per_s2": decel,
             "bridged_samples": n_bridged}

@@ -5,7 +5,6 @@ pool and re-run exactly (the seed fixes the sensor noise)."""
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,7 +62,7 @@ def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo:
     """One closed-loop run of the paper's experiments (`spec`: condition, input, law,
     rep = noise seed 1000 + rep). Returns the trace from the instant the input starts."""
     if spec.n:
-        design = dataclasses.replace(design, n=spec.n, lambda_s=1.0 / (spec.n * design.beta_1_per_s))
+        design = design.with_n(spec.n)
     return simulate(spec.controller, stage.with_condition(spec.condition), design, pddo,
                     INPUTS[spec.input], seed=1000 + spec.rep, period_s=period_s, settle_s=settle_s)
 

@@ -16,6 +16,7 @@ import numpy as np
 from controller.analysis import LoopAnalysis
 from controller.design_data import NctfDesign
 from controller.experiments import Input, simulate
+from controller.metrics import step_metrics
 from sim_backend.params import StageParams
 
 
@@ -72,8 +73,7 @@ def measure_oscillation(t_s: np.ndarray, e_m: np.ndarray, t_from_s: float, t_to_
     half-cycle spacing. None if fewer than `min_peaks` half-cycles qualify."""
     m = (t_s >= t_from_s) & (t_s <= t_to_s)
     tp, pk = half_cycle_peaks(t_s[m], e_m[m], floor_m)
-    keep = pk <= ceiling_m
-    # the run of consecutive qualifying half-cycles (a gap would break the spacing)
+    keep = pk <= ceiling_m                 # inside the linear range only
     tp, pk = tp[keep], pk[keep]
     if tp.size < min_peaks:
         return None
@@ -88,18 +88,16 @@ def frictionless(params: StageParams) -> StageParams:
     return dataclasses.replace(params, coulomb_scale=0.0)
 
 
-def with_lambda_n(design: NctfDesign, n: int | None) -> NctfDesign:
-    """The design with lambda = 1/(n beta) (None: unchanged)."""
-    if n is None:
-        return design
-    return dataclasses.replace(design, n=n, lambda_s=1.0 / (n * design.beta_1_per_s))
+def overshoot_pct(trace: dict[str, np.ndarray], height_m: float) -> float:
+    """Overshoot [%] of a step trace from 0 (controller/metrics.py's definition)."""
+    return step_metrics(trace["t"], trace["xr"], trace["x"], 0.0, 0.0, height_m)["os_pct"]
 
 
 def step_trace(controller: str, params: StageParams, design: NctfDesign, pddo: dict, height_m: float,
                record_s: float, n: int | None = None) -> dict[str, np.ndarray]:
     """A noise-free step run (the interferometer's quantisation only)."""
     params = dataclasses.replace(params, sensor_noise_m=0.0)
-    return simulate(controller, params, with_lambda_n(design, n), pddo,
+    return simulate(controller, params, design if n is None else design.with_n(n), pddo,
                     Input("check", "step", height_m=height_m, record_s=record_s))
 
 

@@ -212,17 +212,13 @@ def stability_data(design, beta_t: float, grid: int) -> dict:
 def disturbance_data(design) -> dict:
     """|X/F| [dB re 1 m/N] against w/wn for CM and AR-CM at the design's wn and at the
     paper's 25 rad/s (same zeta, beta, n; Kp = 2 zeta wn/K, Ki = wn^2/K)."""
-    import dataclasses
-
     import numpy as np
 
     from controller import analysis as an
     ratio = np.logspace(-1, 1, 400)
     out = {"ratio": ratio.tolist(), "cases": {}}
-    k = design.gain_m_per_s2_per_a
     for wn in (design.wn_rad_per_s, PAPER_FIG4C_WN_RAD_PER_S):
-        d = dataclasses.replace(design, wn_rad_per_s=wn, kp_a_s_per_m=2 * design.zeta * wn / k,
-                                ki_a_per_m=wn**2 / k)
+        d = design.with_wn(wn)
         w = ratio * wn
         m_cm = an.nctf_loop_from_design(d, False).disturbance_magnitude(w)
         m_ar = an.nctf_loop_from_design(d, True).disturbance_magnitude(w)
@@ -253,11 +249,9 @@ def phase_plane_data(design, pddo: dict) -> dict:
             for law in ("cm", "ar-cm"):
                 tr = lc.step_trace(law, params, design, pddo, height_m, 1.8)
                 de = filtered_derivative(tr["e"], 400e-6, design.td_s)
-                x, xr = tr["x"], tr["xr"]
-                os_pct = max(0.0, float(np.max(x - xr[-1])) / height_m * 100.0)
                 runs[f"{law} {height_m * 1e3:g}mm{'' if friction else ' frictionless'}"] = {
                     "law": law, "height_m": height_m, "friction": friction, "t": tr["t"].tolist(),
-                    "e_m": tr["e"].tolist(), "de_m_per_s": de.tolist(), "overshoot_pct": os_pct,
+                    "e_m": tr["e"].tolist(), "de_m_per_s": de.tolist(), "overshoot_pct": lc.overshoot_pct(tr, height_m),
                     "max_abs_e_last_0p5s_m": float(np.max(np.abs(tr["e"][tr["t"] >= tr["t"][-1] - 0.5]))),
                 }
     return {"nct_e_m": list(design.nct_e_m), "nct_de_m_per_s": list(design.nct_de_m_per_s), "runs": runs}
@@ -306,7 +300,7 @@ def agreement_data(design, pddo: dict, record_s: float = 3.0) -> tuple[list[dict
                     "last_1s": {"max_abs_e_m": float(np.max(np.abs(e[late]))),
                                 "omega_rad_per_s": None if cycle is None else cycle.omega_rad_per_s,
                                 "n_half_cycles": 0 if cycle is None else cycle.n_peaks},
-                    "overshoot_pct": max(0.0, float(np.max(tr["x"] - tr["xr"][-1])) / height_m * 100.0),
+                    "overshoot_pct": lc.overshoot_pct(tr, height_m),
                 }
             rows.append(row)
     return rows, traces

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from controller.design_data import NctfDesign
+from controller.design_data import NctfDesign, pi_gains
 from controller.laws.base import Law
 from hal.errors import ConfigError
 
@@ -77,6 +77,7 @@ def paper_design(
     delta = beta
     v1 = fc / (m * delta - cn)       # delta v = (cn v + Fc)/M
     g_end = (cn * v_max_m_per_s + fc) / m
+    kp, ki = pi_gains(zeta, wn_rad_per_s, k)
     return NctfDesign(
         beta_1_per_s=beta,
         delta_1_per_s=delta,
@@ -86,8 +87,8 @@ def paper_design(
         zeta=zeta,
         wn_rad_per_s=wn_rad_per_s,
         gain_m_per_s2_per_a=k,
-        kp_a_s_per_m=2.0 * zeta * wn_rad_per_s / k,
-        ki_a_per_m=wn_rad_per_s**2 / k,
+        kp_a_s_per_m=kp,
+        ki_a_per_m=ki,
         nct_e_m=nct_e,
         nct_de_m_per_s=nct_de,
         delta_de_m_per_s=[0.0, v1, v_max_m_per_s],
