@@ -47,6 +47,9 @@ class RtSection:
     mlockall: bool = True
     gc_freeze: bool = True
     spin_s: float = field(default=100e-6, metadata=rng(0.0, 0.1, "spin (busy-wait) the last part before a deadline"))
+    #: false: overruns are counted, skipped and reported but never a fault. Only for tests
+    #: of behaviour on a shared machine (tests/test_end_to_end_hw.py); never on a stage PC
+    overrun_fault: bool = True
     overrun_fault_count: int = field(default=20, metadata=rng(1, 10**6, "more than this many overruns ..."))
     overrun_window_s: float = field(default=1.0, metadata=rng(1e-3, 3600.0, "... within this window is a fault"))
     overrun_summary_s: float = field(default=1.0, metadata=rng(0.1, 3600.0, "overrun summaries at most this often"))

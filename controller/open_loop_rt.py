@@ -129,7 +129,7 @@ def _munlockall() -> None:
 def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, *,
                      clock: RtClock | VirtualClock | None = None, delay_periods: int = 1,
                      rt: Any = None, overrun_fault_count: int = 20, overrun_window_s: float = 1.0,
-                     max_overrun_fraction: float = 0.03, start_m: float = 0.0,
+                     overrun_fault: bool = True, max_overrun_fraction: float = 0.03, start_m: float = 0.0,
                      stop: StopRequest | None = None) -> RtRecord:
     """Run the designed pulse on `axis` (configured, inactive) under `clock` (default
     RtClock) at `period_s`. `limits` are the supervisor's (see experiment_limits); `rt`
@@ -145,7 +145,7 @@ def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limit
     nan = math.nan
     x = [nan] * n                 # preallocated: the tick only stores floats
     cmd = [0.0] * n
-    sup = Supervisor(axis, limits, overrun_fault_count, overrun_window_s)
+    sup = Supervisor(axis, limits, overrun_fault_count, overrun_window_s, overrun_fault)
     T = int(round(period_s * 1e9))
     wait = clock.wait_until
     now_ns = clock.now_ns

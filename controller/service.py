@@ -92,7 +92,8 @@ class Service:
             raise HalError(f"controller {cfg.loop.controller!r} is not available; have {sorted(self.laws)}")
         from controller.trajectory import Reference
         self.reference = Reference(0.0)
-        self.supervisor = Supervisor(self.axis, cfg.limits, cfg.rt.overrun_fault_count, cfg.rt.overrun_window_s)
+        self.supervisor = Supervisor(self.axis, cfg.limits, cfg.rt.overrun_fault_count, cfg.rt.overrun_window_s,
+                                     cfg.rt.overrun_fault)
         self.batch_ticks = cfg.zmq.batch_ticks
         self.recorder = Recorder(self.batch_ticks * cfg.zmq.ring_batches)
         self.loop = ControlLoop(self.axis, self.laws[cfg.loop.controller], self.reference, self.supervisor,

@@ -38,7 +38,7 @@ _D_ESTOP = "emergency stop"
 
 class Supervisor:
     def __init__(self, axis: Axis, limits: Limits, overrun_fault_count: int = 20,
-                 overrun_window_s: float = 1.0) -> None:
+                 overrun_window_s: float = 1.0, overrun_fault: bool = True) -> None:
         self.axis = axis
         self.limits = limits
         self.fault_code = FAULT_NONE
@@ -48,6 +48,7 @@ class Supervisor:
         # overrun window: times of the last N+1 overruns in a preallocated ring
         self.overrun_fault_count = int(overrun_fault_count)
         self.overrun_window_s = float(overrun_window_s)
+        self.overrun_fault = bool(overrun_fault)   # False: count overruns, never trip on them
         self._ovr_times = [-1e300] * (self.overrun_fault_count + 1)
         self._ovr_j = 0
         self.overruns = 0            # overruns noted in total
@@ -79,7 +80,7 @@ class Supervisor:
             j = 0
         self._ovr_j = j
         # times[j] is now the oldest of the last N+1 overruns
-        if t_s - times[j] <= self.overrun_window_s:
+        if t_s - times[j] <= self.overrun_window_s and self.overrun_fault:
             self.trip(FAULT_OVERRUN, _D_OVERRUN)
 
     def check(self, xr_m: float, x_m: float, current_a: float) -> float:

@@ -97,7 +97,12 @@ def test_tool_refuses_with_message(tmp_path, capsys):
 
 
 def test_committed_design_is_reproducible(designed):
-    """config/design/sim-default.toml is what `nctf design` gives on the default stage."""
+    """config/design/sim-default.toml is what `nctf design` gives on the default stage.
+    rel=1e-9: the experiment is a seeded simulation (IEEE arithmetic, the same on every
+    machine up to the last bits of scipy's Savitzky-Golay convolution), and K, alpha, f
+    come from a 3-column least squares with cond(A) ~ 130 (1498 rows), so a last-bit
+    difference in the smoothed derivatives moves the fit by ~1e-13 relative; a real
+    change (0.1 % of mass or force constant) moves K by 1e-3, six orders more."""
     committed = load_design("config/design/sim-default.toml")
     fresh, _, _, _ = designed
     for name in ("kp_a_s_per_m", "ki_a_per_m", "gain_m_per_s2_per_a", "lambda_s", "td_s"):

@@ -63,6 +63,11 @@ def write_service_config(tmp_path: Path, link: Path, can_port: int) -> Path:
     hw = (CONFIG / "hw-emulated.toml").read_text()
     hw = sub_once(r'^port = "/tmp/nctf-interferometer"', f'port = "{link}"', hw)
     hw = sub_once(r"^port = 29536", f"port = {can_port}", hw)
+    # the devices' stall tolerance, also for load only: 100 ticks = 40 ms (the deployment
+    # file's 25 tripped a sensor fault under a CPU hog). Beam loss, EMCY and an amplifier
+    # fault are never tolerated, so the fault tests below are unaffected.
+    hw = sub_once(r"^bad_frame_tolerance = \d+", "bad_frame_tolerance = 100", hw)
+    hw = sub_once(r"^tpdo_miss_tolerance = \d+", "tpdo_miss_tolerance = 100", hw)
     hw_toml = tmp_path / "hw.toml"
     hw_toml.write_text(hw)
     svc = (CONFIG / "emulated.toml").read_text()
@@ -72,6 +77,13 @@ def write_service_config(tmp_path: Path, link: Path, can_port: int) -> Path:
     svc = sub_once(r'^controllers = "(.*?)"', lambda m: f'controllers = "{CONFIG / m.group(1)}"', svc)  # type: ignore[arg-type]
     svc = sub_once(r'^command = ".*?"', 'command = "tcp://127.0.0.1:*"', svc)
     svc = sub_once(r'^telemetry = ".*?"', 'telemetry = "tcp://127.0.0.1:*"', svc)
+    # These tests are about behaviour (settling, faults, reset, the drive's own watchdog),
+    # not about how this machine schedules two processes: on a shared 2-core machine the
+    # emulator and the service stall for ms now and then (issue 9: 41 overruns in a run
+    # with another job on the second core faulted the service). So the overrun policy is
+    # switched off here, explicitly; the overrun fault is tested deterministically on the
+    # virtual clock (tests/test_supervisor.py).
+    svc = sub_once(r"^(overrun_fault_count = )", r"overrun_fault = false\n\1", svc)
     svc_toml = tmp_path / "emulated.toml"
     svc_toml.write_text(svc)
     return svc_toml

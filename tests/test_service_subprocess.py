@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,11 +25,28 @@ ROOT = Path(__file__).resolve().parents[1]
 NCTF = [sys.executable, "-m", "tools.cli"]
 
 
+def sim_config(tmp_path: Path) -> Path:
+    """config/sim.toml with the overrun fault switched off, explicitly: these tests are
+    about the protocol and the shutdown paths, not about how a shared machine schedules
+    the service (the overrun fault is tested on the virtual clock, test_supervisor.py)."""
+    cfg = tmp_path / "sim.toml"
+    if not cfg.exists():
+        text = (ROOT / "config" / "sim.toml").read_text()
+        text, n = re.subn(r"^(overrun_fault_count = )", r"overrun_fault = false\n\1", text, count=1, flags=re.M)
+        assert n == 1, "config/sim.toml changed: no overrun_fault_count"
+        for key in ("design", "controllers"):
+            text, n = re.subn(rf'^{key} = "(.*?)"', lambda m, k=key: f'{k} = "{ROOT / "config" / m.group(1)}"',
+                              text, count=1, flags=re.M)
+            assert n == 1, f"config/sim.toml changed: no {key}"
+        cfg.write_text(text)
+    return cfg
+
+
 class Server:
     def __init__(self, tmp_path: Path, *extra: str) -> None:
         self.log = tmp_path / f"serve-{time.monotonic_ns()}.log"
         self.proc = subprocess.Popen(
-            NCTF + ["serve", "--config", str(ROOT / "config" / "sim.toml"), "--command", "tcp://127.0.0.1:*",
+            NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log), *extra],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 60

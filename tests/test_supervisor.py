@@ -5,6 +5,8 @@ cause is in status and in the log."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -166,6 +168,31 @@ def test_overruns_spread_beyond_the_window_do_not_fault():
     h.ticks(250)
     st = h.cmd("status")["result"]
     assert st["overruns"] == 5 and st["state"] == "active"
+
+
+def test_overrun_fault_switched_off_counts_but_never_trips():
+    """[rt] overrun_fault = false (the end-to-end tests on a shared machine): the same
+    overruns that fault above are counted, skipped and flagged, and the axis stays active."""
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"overrun_fault_count": 3, "overrun_window_s": 1.0, "overrun_fault": False})
+    h.ticks(10)
+    h.cmd("enable")
+    for w in range(20, 60, 4):            # 10 overruns within 20 ms
+        clock.add_lateness(w, 1.0e-3)
+    h.ticks(100)
+    st = h.cmd("status")["result"]
+    assert st["state"] == "active" and st["fault"] == "none"
+    assert st["overruns"] == 10 and st["skipped_ticks"] == 20
+    assert np.count_nonzero(h.trace()["flags"] & FLAG_OVERRUN) == 10
+
+
+def test_every_deployment_file_keeps_the_overrun_fault():
+    """Only tests switch the overrun fault off: every committed deployment has it on."""
+    from controller import deploy_config
+    for name in ("sim.toml", "emulated.toml", "stage-pc.toml", "hw-stage-pc.toml"):
+        path = Path(__file__).resolve().parents[1] / "config" / name
+        if path.is_file() and "[loop]" in path.read_text():
+            assert deploy_config.load(path).rt.overrun_fault, name
 
 
 def test_overrun_summary_at_most_once_a_second():

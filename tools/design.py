@@ -114,6 +114,7 @@ def run_design_rt(args: argparse.Namespace) -> tuple:
             rec = run_open_loop_rt(axis, plan, period_s, limits, clock=RtClock(dep.rt.spin_s), delay_periods=delay,
                                    rt=dep.rt, overrun_fault_count=dep.rt.overrun_fault_count,
                                    overrun_window_s=dep.rt.overrun_window_s,
+                                   overrun_fault=dep.rt.overrun_fault,
                                    max_overrun_fraction=args.max_overrun_fraction, start_m=start_m, stop=stop)
         finally:
             axis.close()
