@@ -150,11 +150,8 @@ class Client:
     def step(self, target_m: float) -> dict[str, Any]:
         return self.request("step", target=float(target_m))
 
-    def move_to(self, target_m: float, v_max_m_per_s: float, a_max_m_per_s2: float,
-                j_max_m_per_s3: float | None = None) -> dict[str, Any]:
+    def move_to(self, target_m: float, v_max_m_per_s: float, a_max_m_per_s2: float) -> dict[str, Any]:
         args = {"target": float(target_m), "v_max": float(v_max_m_per_s), "a_max": float(a_max_m_per_s2)}
-        if j_max_m_per_s3 is not None:
-            args["j_max"] = float(j_max_m_per_s3)
         return self.request("move", **args)
 
     def sine(self, amplitude_m: float, frequency_hz: float, cycles: float | None = None,
@@ -167,7 +164,9 @@ class Client:
         return self.request("sine", **args)
 
     def trajectory(self, points_m: list[float] | np.ndarray, dt_s: float) -> dict[str, Any]:
-        return self.request("trajectory", dt=float(dt_s), points=[float(p) for p in points_m])
+        # packed little-endian float64: the front-end checks it vectorised (docs/protocol.md)
+        pts = np.ascontiguousarray(points_m, dtype="<f8").tobytes()
+        return self.request("trajectory", dt=float(dt_s), points=pts)
 
     def controller(self, name: str) -> dict[str, Any]:
         return self.request("controller", name=name)

@@ -53,6 +53,15 @@ class RtSection:
     overrun_fault_count: int = field(default=20, metadata=rng(1, 10**6, "more than this many overruns ..."))
     overrun_window_s: float = field(default=1.0, metadata=rng(1e-3, 3600.0, "... within this window is a fault"))
     overrun_summary_s: float = field(default=1.0, metadata=rng(0.1, 3600.0, "overrun summaries at most this often"))
+    #: one wake-up later than this while active is fault `stall` (the drive held a stale
+    #: current that long); keep it below the drive's own watchdog
+    max_stall_s: float = field(default=20e-3, metadata=rng(1e-3, 10.0, "longest tolerated wake-up delay"))
+    #: no message from the front-end for this long: it is gone, the core holds the stage
+    frontend_timeout_s: float = field(default=1.0, metadata=rng(0.05, 60.0))
+    #: status snapshots core -> front-end per second (what `status` answers with)
+    core_status_hz: float = field(default=50.0, metadata=rng(1.0, 1000.0))
+    #: pin the front-end process to this CPU; -1: do not pin
+    frontend_cpu: int = field(default=-1, metadata=rng(-1, 1023))
 
 
 @dataclass(frozen=True)
@@ -60,7 +69,6 @@ class CommandLimits:
     """Ranges of command arguments (out_of_range outside them)."""
     v_max_m_per_s: float = field(default=0.1, metadata=rng(1e-6, 10.0, "largest move v_max"))
     a_max_m_per_s2: float = field(default=5.0, metadata=rng(1e-6, 1e3, "largest move a_max"))
-    j_max_m_per_s3: float = field(default=1e4, metadata=rng(1e-6, 1e9, "largest move j_max"))
     sine_amplitude_m: float = field(default=10e-3, metadata=rng(0.0, 22e-3, "largest sine amplitude"))
     sine_frequency_hz: float = field(default=50.0, metadata=rng(1e-3, 1250.0, "largest sine frequency"))
     sine_cycles_max: float = field(default=1e6, metadata=rng(1.0, 1e9))
@@ -78,6 +86,15 @@ class ZmqSection:
     max_request_bytes: int = field(default=1 << 20, metadata=rng(64, 1 << 28))
     commands_per_tick: int = field(default=4, metadata=rng(1, 100, "requests handled per tick at most"))
     ring_batches: int = field(default=400, metadata=rng(2, 10**6, "recorder ring, in batches"))
+    #: per-client token bucket (front-end): requests per second and burst, beyond: busy
+    client_rate_hz: float = field(default=200.0, metadata=rng(0.1, 1e6))
+    client_burst: int = field(default=50, metadata=rng(1, 10**6))
+    #: distinct command clients tracked at once (idle ones are forgotten after 10 s)
+    max_clients: int = field(default=64, metadata=rng(1, 10**5))
+    #: telemetry subscriptions applied at once (only prefixes of tlm/evt/sta count)
+    max_subscriptions: int = field(default=256, metadata=rng(1, 10**6))
+    #: requests forwarded to the core and not yet answered, at most (beyond: busy)
+    pending_max: int = field(default=64, metadata=rng(1, 10**4))
 
 
 @dataclass(frozen=True)

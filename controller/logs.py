@@ -10,7 +10,7 @@ from typing import IO, Any
 
 import structlog
 
-_LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
+LEVELS = _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
 def configure(level: str = "info", file: str = "", stream: IO[str] | None = None) -> IO[str]:
@@ -52,3 +52,9 @@ def logger_to(stream: IO[str], level: str = "info") -> Any:
                     structlog.processors.format_exc_info, structlog.processors.JSONRenderer(default=_default)],
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
     )
+
+
+#: the processors of every JSON-lines logger here
+PROCESSORS = [structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True),
+              structlog.processors.format_exc_info, structlog.processors.JSONRenderer(default=_default)]
+

@@ -10,7 +10,7 @@ is deterministic for a given plant seed.
 
 from __future__ import annotations
 
-from hal.errors import FAULT_NONE
+from hal.errors import FAULT_ACTUATOR, FAULT_NONE, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis
 
 from controller.laws.base import Law
@@ -32,6 +32,7 @@ class ControlLoop:
         self.xr_m = 0.0      # last reference
         self.current_a = 0.0 # last current written
         self.k = -1          # last tick index run
+        self.error: BaseException | None = None   # the exception an internal fault came from
 
     # -- outside the tick ----------------------------------------------------------
     def enable(self) -> None:
@@ -45,31 +46,62 @@ class ControlLoop:
         self.reference.reset(self.x_m)
 
     def set_law(self, law: Law) -> None:
+        """Switch the law bumplessly: the new law starts from the present error at rest
+        with its integrator (NCTF) or observer (PDDO) seeded so that its first output is
+        the current the stage is getting now (issue 11: a switch while holding against a
+        constant force must not drop the holding current)."""
         law.reset(self.reference.last_m, self.x_m)
+        law.seed_current(self.current_a if self.axis.state == ACTIVE else 0.0, self.reference.last_m, self.x_m)
         self.law = law
 
     # -- the tick -------------------------------------------------------------------
-    def tick(self, k: int, late_s: float = 0.0, compute_s: float = 0.0) -> float:
-        """Run tick k (deadline t = k T). Returns the current written [A]."""
+    def tick(self, k: int, late_s: float = 0.0, compute_s: float = 0.0, skipped: int = 0) -> float:
+        """Run tick k (deadline t = k T), `skipped` periods after the previous tick ran
+        (an overrun). Returns the current written [A]. Never raises: a device that fails
+        (OSError) is a sensor or actuator fault, a non-finite reading a sensor fault,
+        anything else an internal fault; each with zero current in this same tick."""
         t_s = k * self.period_s
         axis = self.axis
-        x = axis.read()
-        ref = self.reference
-        xr = ref.next(t_s)
-        law = self.law
-        if axis.state == ACTIVE and axis.fault_code == FAULT_NONE:
-            if ref.jump_m != 0.0:
-                law.reference_jump(ref.jump_m)   # a step input is not differentiated
-            i = law.step(xr, x)
-        else:
-            i = 0.0
         sup = self.supervisor
-        i = sup.check(xr, x, i)
-        axis.write(i)
-        if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
-            # the actuator reported a fault in this write (EMCY, fault statusword,
-            # missing TPDO1): make it safe in this same tick, not the next
-            sup.trip(axis.fault_code, axis.fault_detail)
+        law = self.law
+        ref = self.reference
+        x = self.x_m
+        xr = self.xr_m
+        i = 0.0
+        try:
+            try:
+                x = axis.read()
+            except OSError as exc:               # the transport is gone (broken pipe, closed port)
+                sup.trip(FAULT_SENSOR, _device_detail("interferometer", exc))
+                x = self.x_m
+            if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
+                sup.trip(FAULT_SENSOR, _D_NONFINITE)
+                x = self.x_m
+            xr_prev = self.xr_m
+            xr = ref.next(t_s)
+            if axis.state == ACTIVE and axis.fault_code == FAULT_NONE and sup.fault_code == FAULT_NONE:
+                if ref.jump_m != 0.0:
+                    law.reference_jump(ref.jump_m)   # a step input is not differentiated
+                if skipped > 0:                      # advance the law over the periods that were missed
+                    law.catch_up(xr_prev, xr - ref.jump_m, self.x_m, x, skipped, self.current_a)
+                i = law.step(xr, x)
+            i = sup.check(xr, x, i)
+            try:
+                axis.write(i)
+            except OSError as exc:
+                sup.trip(FAULT_ACTUATOR, _device_detail("amplifier", exc))
+                i = 0.0
+            if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
+                # the actuator reported a fault in this write (EMCY, fault statusword,
+                # missing TPDO1): make it safe in this same tick, not the next
+                sup.trip(axis.fault_code, axis.fault_detail)
+        except Exception as exc:  # noqa: BLE001 - a bug in a law or a driver: safe first, never out of the tick
+            i = 0.0
+            self.error = exc                     # reported by the service after write(), with its traceback
+            try:
+                sup.internal()
+            except Exception:  # noqa: BLE001 - the axis itself fails to disable: nothing more to try here
+                pass
         flags = FLAG_ACTIVE if axis.state == ACTIVE else 0
         code = sup.fault_code
         if code != FAULT_NONE:
@@ -80,6 +112,15 @@ class ControlLoop:
         self.current_a = i
         self.k = k
         return i
+
+
+#: beyond this a reading is not a position on any stage (and NaN fails the test too)
+_X_MAX_M = 1.0
+_D_NONFINITE = "non-finite or absurd position reading"
+
+
+def _device_detail(device: str, exc: OSError) -> str:
+    return f"{device} transport lost: {type(exc).__name__}: {exc}"
 
 
 def run_virtual(loop: ControlLoop, n_ticks: int, start_tick: int = 0) -> None:

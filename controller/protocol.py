@@ -25,13 +25,14 @@ BAD_ARGUMENT = "bad_argument"
 OUT_OF_RANGE = "out_of_range"
 WRONG_STATE = "wrong_state"
 INTERNAL = "internal"
-ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL)
+BUSY = "busy"          # a rate, connection or queue limit of the front-end: retry later
+ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL, BUSY)
 
 LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
 
 F = "float"      # a finite real number (msgpack int or float, not bool)
 S = "str"
-FL = "floats"    # a list of finite reals
+FL = "floats"    # finite reals: a list, or bytes of packed little-endian float64 (vectorised checks)
 
 #: cmd -> {argument: (kind, required)}
 COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
@@ -43,7 +44,7 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "reset": {},
     "hold": {},
     "step": {"target": (F, True)},
-    "move": {"target": (F, True), "v_max": (F, True), "a_max": (F, True), "j_max": (F, False)},
+    "move": {"target": (F, True), "v_max": (F, True), "a_max": (F, True)},
     "sine": {"amplitude": (F, True), "frequency": (F, True), "cycles": (F, False), "offset": (F, False)},
     "trajectory": {"dt": (F, True), "points": (FL, True)},
     "controller": {"name": (S, True)},
@@ -68,7 +69,6 @@ class Ranges:
     period_s: float = 400e-6
     v_max_m_per_s: float = 0.1
     a_max_m_per_s2: float = 5.0
-    j_max_m_per_s3: float = 1e4
     sine_amplitude_m: float = 10e-3
     sine_frequency_hz: float = 50.0
     sine_cycles_max: float = 1e6
@@ -118,6 +118,38 @@ def _finite(name: str, v: Any) -> float:
     return x
 
 
+def _floats(name: str, v: Any, n_max: int) -> np.ndarray:
+    """A list of numbers or packed little-endian float64 -> a float64 array, checked
+    with vectorised operations (a 100,000-point trajectory costs ~ms, not ~100 ms)."""
+    if isinstance(v, bytes):
+        if len(v) % 8:
+            raise ProtocolError(BAD_ARGUMENT, f"{name!r} as bytes must be packed float64 (length {len(v)} "
+                                              f"is not a multiple of 8)")
+        n = len(v) // 8
+        if n > n_max:
+            raise ProtocolError(OUT_OF_RANGE, f"{name!r} has {n} points, at most {n_max}")
+        p = np.frombuffer(v, dtype="<f8")
+    elif isinstance(v, list):
+        if len(v) > n_max:
+            raise ProtocolError(OUT_OF_RANGE, f"{name!r} has {len(v)} points, at most {n_max}")
+        for j, x in enumerate(v):
+            if type(x) is not float and type(x) is not int:     # bool, str, None, nested list
+                raise ProtocolError(BAD_ARGUMENT, f"'{name}[{j}]' must be a number, got {type(x).__name__}")
+        try:
+            p = np.array(v, dtype="<f8")
+        except OverflowError:
+            big = next(j for j, x in enumerate(v) if abs(x) > 1e308)
+            raise ProtocolError(BAD_ARGUMENT, f"'{name}[{big}]' must be finite, got a huge integer") from None
+    else:
+        raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a list of numbers or packed float64 bytes, "
+                                          f"got {type(v).__name__}")
+    bad = np.flatnonzero(~np.isfinite(p))
+    if bad.size:
+        j = int(bad[0])
+        raise ProtocolError(BAD_ARGUMENT, f"'{name}[{j}]' must be finite, got {float(p[j])!r}")
+    return p
+
+
 def _check_range(name: str, x: float, lo: float, hi: float, unit: str, lo_open: bool = False) -> None:
     if (x <= lo if lo_open else x < lo) or x > hi:
         lb = "(" if lo_open else "["
@@ -155,11 +187,7 @@ def validate(obj: dict[str, Any], r: Ranges) -> Request:
                 raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a string, got {type(v).__name__}")
             args[name] = v
         else:
-            if not isinstance(v, list):
-                raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a list of numbers, got {type(v).__name__}")
-            if len(v) > r.trajectory_points_max:
-                raise ProtocolError(OUT_OF_RANGE, f"{name!r} has {len(v)} points, at most {r.trajectory_points_max}")
-            args[name] = [_finite(f"{name}[{j}]", p) for j, p in enumerate(v)]
+            args[name] = _floats(name, v, r.trajectory_points_max)
     _check_ranges(cmd, args, r)
     return Request(cmd=cmd, id=rid, args=args)
 
@@ -171,8 +199,6 @@ def _check_ranges(cmd: str, a: dict[str, Any], r: Ranges) -> None:
     if cmd == "move":
         _check_range("v_max", a["v_max"], 0.0, r.v_max_m_per_s, "m/s", lo_open=True)
         _check_range("a_max", a["a_max"], 0.0, r.a_max_m_per_s2, "m/s^2", lo_open=True)
-        if "j_max" in a:
-            _check_range("j_max", a["j_max"], 0.0, r.j_max_m_per_s3, "m/s^3", lo_open=True)
     elif cmd == "sine":
         amp, f = a["amplitude"], a["frequency"]
         _check_range("amplitude", amp, 0.0, r.sine_amplitude_m, "m", lo_open=True)
@@ -194,11 +220,11 @@ def _check_ranges(cmd: str, a: dict[str, Any], r: Ranges) -> None:
         pts = a["points"]
         if len(pts) < 2:
             raise ProtocolError(OUT_OF_RANGE, "'points' needs at least 2 points")
-        p = np.asarray(pts, dtype=float)
+        p = pts
         bad = np.flatnonzero(np.abs(p) > s)
         if bad.size:
             j = int(bad[0])
-            raise ProtocolError(OUT_OF_RANGE, f"points[{j}] = {pts[j]!r} m outside the soft travel +-{s} m")
+            raise ProtocolError(OUT_OF_RANGE, f"points[{j}] = {float(p[j])!r} m outside the soft travel +-{s} m")
         v = float(np.max(np.abs(np.diff(p)))) / dt
         if v > r.v_max_m_per_s:
             raise ProtocolError(OUT_OF_RANGE, f"velocity between points {v:.4g} m/s above {r.v_max_m_per_s} m/s")

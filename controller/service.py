@@ -1,36 +1,38 @@
-"""The real-time controller service (`nctf serve`): the loop of controller.loop under
-the absolute-deadline clock of controller.rt, with the ZeroMQ command (ROUTER) and
-telemetry (XPUB) endpoints of docs/protocol.md, the safety supervisor, structured logs
-and a clean shutdown.
+"""The real-time core of the controller service: the loop of controller.loop under
+the absolute-deadline clock of controller.rt, the safety supervisor, and a bounded,
+never-blocking channel to the front-end (controller.frontend), which owns every
+socket that faces clients (docs/service.md, "Two processes").
 
-One Python thread does everything (architecture.md): wait for deadline k, run the tick
-(read, reference, law, supervisor, write, record), then - after write(), outside the
-critical section - publish a telemetry batch every `batch_ticks` ticks, handle at most
-`commands_per_tick` requests polled without blocking, and emit events. Every exit path
-(normal end, SIGINT/SIGTERM, an exception in the tick) goes through one finally block
-that disables the amplifier with zero current and logs a `final_state` line.
+Per period, after write() and outside the critical section, the core closes a
+telemetry batch every `batch_ticks` ticks and hands it to the channel (NOBLOCK), and
+executes at most `commands_per_tick` requests that the front-end has already decoded
+and validated; each costs O(1) (a trajectory's points arrive packed). Every exit path
+(normal end, SIGINT/SIGTERM, an exception) goes through one finally block that
+disables the amplifier with zero current and logs a `final_state` line.
+
+`Service` without a channel runs in-process (tests, benchmarks): `handle_raw` then
+does the front-end's decoding and validation itself.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
 import traceback
 from typing import Any
 
-import zmq
-
 from controller import logs
 from controller import protocol as P
+from controller.channel import K_HB, K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
 from controller.loop import ControlLoop
 from controller.recorder import FLAG_OVERRUN, Recorder
 from controller.rt import RtClock, VirtualClock, schedule, setup_realtime, undo_realtime
 from controller.supervisor import Supervisor
-from controller.telemetry import TelemetryPublisher
 from controller.trajectory import Buffered, Hold, Move, Sine, Step
-from hal.errors import FAULT_NAMES, FAULT_NONE, HalError, LifecycleError
+from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
 EXIT_OK = 0
@@ -71,14 +73,24 @@ def build_axis(cfg: DeployConfig) -> Axis:
     return make_axis("hw", cfg.hw_table, where=f"{cfg.hw_path} [hw]")
 
 
+def ranges_of(cfg: DeployConfig) -> P.Ranges:
+    """What out_of_range is judged against, from the deployment config."""
+    lim, cl = cfg.limits, cfg.commands
+    return P.Ranges(
+        soft_travel_m=lim.soft_travel_m, period_s=cfg.loop.period_s, v_max_m_per_s=cl.v_max_m_per_s,
+        a_max_m_per_s2=cl.a_max_m_per_s2, sine_amplitude_m=cl.sine_amplitude_m,
+        sine_frequency_hz=cl.sine_frequency_hz, sine_cycles_max=cl.sine_cycles_max,
+        trajectory_points_max=cl.trajectory_points_max, trajectory_dt_max_s=cl.trajectory_dt_max_s)
+
+
 class Service:
     """Build with a DeployConfig; `run()` until stopped. `clock` defaults to the real
     RtClock; tests pass a VirtualClock (then no real-time set-up is attempted).
-    `bind=False` runs without sockets (commands through `handle_raw`)."""
+    Without a `channel` the core runs in-process (commands through `handle_raw`)."""
 
     def __init__(self, cfg: DeployConfig, *, clock: RtClock | VirtualClock | None = None,
-                 axis: Axis | None = None, laws: dict[str, Any] | None = None, bind: bool = True,
-                 realtime: bool | None = None, log: Any = None) -> None:
+                 axis: Axis | None = None, laws: dict[str, Any] | None = None,
+                 channel: CoreChannel | None = None, realtime: bool | None = None, log: Any = None) -> None:
         self.cfg = cfg
         self.log = log if log is not None else logs.get("nctf.service")
         self.period_s = cfg.loop.period_s
@@ -98,13 +110,8 @@ class Service:
         self.recorder = Recorder(self.batch_ticks * cfg.zmq.ring_batches)
         self.loop = ControlLoop(self.axis, self.laws[cfg.loop.controller], self.reference, self.supervisor,
                                 self.recorder, self.period_s)
-        lim, cl = cfg.limits, cfg.commands
-        self.ranges = P.Ranges(
-            soft_travel_m=lim.soft_travel_m, period_s=self.period_s, v_max_m_per_s=cl.v_max_m_per_s,
-            a_max_m_per_s2=cl.a_max_m_per_s2, j_max_m_per_s3=cl.j_max_m_per_s3,
-            sine_amplitude_m=cl.sine_amplitude_m, sine_frequency_hz=cl.sine_frequency_hz,
-            sine_cycles_max=cl.sine_cycles_max, trajectory_points_max=cl.trajectory_points_max,
-            trajectory_dt_max_s=cl.trajectory_dt_max_s)
+        self.ranges = ranges_of(cfg)
+        self.in_loop = False          # True while _loop runs (the core's log lines then go to the channel)
         self.stop_requested = False
         self.stop_reason = ""
         self.exit_code = EXIT_OK
@@ -124,38 +131,14 @@ class Service:
         self._summary_late_max_s = 0.0
         self.late_max_s = 0.0
         self.compute_max_s = 0.0
-        # sockets
-        self.ctx: zmq.Context | None = None
-        self.cmd: zmq.Socket | None = None
-        self.pub: TelemetryPublisher | None = None
-        if bind:
-            self._bind()
-
-    # -- sockets ----------------------------------------------------------------------------
-    def _bind(self) -> None:
-        z = self.cfg.zmq
-        self.ctx = zmq.Context(io_threads=1)
-        cmd = self.ctx.socket(zmq.ROUTER)
-        cmd.setsockopt(zmq.LINGER, 0)
-        cmd.setsockopt(zmq.SNDHWM, 1000)
-        cmd.setsockopt(zmq.RCVHWM, 1000)
-        cmd.setsockopt(zmq.MAXMSGSIZE, 4 * z.max_request_bytes)  # beyond this the peer is dropped
-        cmd.setsockopt(zmq.ROUTER_MANDATORY, 0)
-        cmd.bind(z.command)
-        self.cmd = cmd
-        self.pub = TelemetryPublisher(self.ctx, z.telemetry, z.telemetry_hwm)
-        self.command_endpoint = cmd.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.telemetry_endpoint = self.pub.endpoint
-
-    def _close_sockets(self) -> None:
-        if self.cmd is not None:
-            self.cmd.close(0)
-        if self.pub is not None:
-            self.pub.socket.setsockopt(zmq.LINGER, 500)  # let the last batches go out
-            self.pub.socket.close()
-        if self.ctx is not None:
-            self.ctx.term()
-        self.cmd = self.pub = self.ctx = None
+        self.max_stall_ticks = max(1, int(cfg.rt.max_stall_s / self.period_s))
+        self.stalls = 0
+        # the channel to the front-end (None: in-process)
+        self.channel = channel
+        self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
+        self._frontend_seen_ns = 0
+        self.frontend_connected = False
+        self.frontend_losses = 0
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -173,7 +156,7 @@ class Service:
     def status(self) -> dict[str, Any]:
         sup = self.supervisor
         code = sup.fault_code if sup.fault_code != FAULT_NONE else self.axis.fault_code
-        pub = self.pub
+        ch = self.channel
         seg = self.reference.segment
         t_next = (self.loop.k + 1) * self.period_s
         out = {
@@ -187,10 +170,13 @@ class Service:
             "late_max_s": self.late_max_s, "compute_max_s": self.compute_max_s,
             "trajectory": type(seg).__name__.lower(), "trajectory_done": bool(seg.done(t_next)),
             "batch_ticks": self.batch_ticks, "batches": self.batches_local,
-            "batches_sent": pub.sent[P.TOPIC_TLM] if pub else 0,
-            "batches_dropped": pub.dropped[P.TOPIC_TLM] if pub else 0,
-            "events_dropped": pub.dropped[P.TOPIC_EVT] if pub else 0,
-            "status_dropped": pub.dropped[P.TOPIC_STA] if pub else 0,
+            "batches_sent": ch.sent[b"tlm"] if ch else 0,
+            "batches_dropped": ch.dropped[b"tlm"] if ch else 0,       # by the core-to-front-end channel
+            "events_dropped": ch.dropped[b"evt"] if ch else 0,
+            "status_dropped": ch.dropped[b"sta"] if ch else 0,
+            "logs_dropped": ch.dropped[b"log"] if ch else 0,
+            "stalls": self.stalls, "frontend_connected": self.frontend_connected,
+            "frontend_losses": self.frontend_losses,
             "requests": self.requests,
             "uptime_s": time.time() - self.started_unix_s,
             "rt": {r["step"]: r["applied"] for r in self.rt_report},
@@ -198,8 +184,8 @@ class Service:
         return out
 
     def _event(self, kind: str, **fields: Any) -> None:
-        if self.pub is not None:
-            self.pub.event(kind, self.loop.k * self.period_s, tick=self.loop.k, **fields)
+        if self.channel is not None:
+            self.channel.send_event({"kind": kind, "t": self.loop.k * self.period_s, "tick": self.loop.k, **fields})
 
     def _check_state_change(self) -> None:
         st = (self.state, self.supervisor.fault_code)
@@ -212,6 +198,11 @@ class Service:
             # a fault tripped in the tick: the reference stops where the stage is
             self.reference.hold(self.loop.x_m)
             name = FAULT_NAMES.get(st[1], str(st[1]))
+            err = self.loop.error
+            if err is not None:
+                self.loop.error = None
+                self.log.error("tick_exception", error=repr(err), tick=self.loop.k,
+                               traceback="".join(traceback.format_exception(err)))
             self.log.warning("fault", fault=name, detail=sup.fault_detail, tick=self.loop.k, x_m=self.loop.x_m,
                              xr_m=self.loop.xr_m, axis_state=self.axis.state)
             self._event("fault", fault=name, detail=sup.fault_detail, x=self.loop.x_m, xr=self.loop.xr_m)
@@ -221,22 +212,43 @@ class Service:
 
     # -- commands -----------------------------------------------------------------------------
     def handle_raw(self, raw: bytes) -> dict[str, Any]:
-        """One request (bytes) -> the reply map. Never raises; never changes anything
-        unless the request is valid and allowed now."""
-        self.requests += 1
+        """One request (bytes) -> the reply map, in-process: the front-end's decoding
+        and validation (controller.frontend.validate_request), then `execute_request`.
+        Never raises; never changes anything unless the request is valid and allowed now."""
+        from controller.frontend import validate_request
         rid = None
         try:
-            obj = P.decode_request(raw, self.cfg.zmq.max_request_bytes)
-            rid = P.request_id(obj)
-            req = P.validate(obj, self.ranges)
-            result = self.execute(req)
+            rid, req = validate_request(raw, self.cfg.zmq.max_request_bytes, self.ranges, self.state)
         except P.ProtocolError as exc:
+            rid = getattr(exc, "rid", None)
+            self.requests += 1
             self.log.info("command_refused", code=exc.code, message=exc.message, id=rid)
             return P.error_reply(rid, exc.code, exc.message)
+        return self.execute_request(req)
+
+    def execute_request(self, req: P.Request) -> dict[str, Any]:
+        """A validated request -> the reply map. Never raises."""
+        self.requests += 1
+        try:
+            result = self.execute(req)
+        except P.ProtocolError as exc:
+            self.log.info("command_refused", code=exc.code, message=exc.message, id=req.id)
+            return P.error_reply(req.id, exc.code, exc.message)
         except Exception as exc:  # noqa: BLE001 - a bug: report it, keep the loop running safely
-            self.log.error("command_internal_error", id=rid, error=repr(exc), traceback=traceback.format_exc())
-            return P.error_reply(rid, P.INTERNAL, f"{type(exc).__name__}: {exc}")
-        return P.ok_reply(rid, result)
+            self.log.error("command_internal_error", id=req.id, error=repr(exc), traceback=traceback.format_exc())
+            return P.error_reply(req.id, P.INTERNAL, f"{type(exc).__name__}: {exc}")
+        return P.ok_reply(req.id, result)
+
+    def _check_jump(self, what: str, first_m: float) -> None:
+        """Accepted means executable: the first reference of a motion may differ from
+        the present position by less than the following-error limit (the supervisor
+        would trip on the first tick otherwise)."""
+        jump = abs(first_m - self.loop.x_m)
+        fe = self.cfg.limits.following_error_m
+        if jump >= fe:
+            raise P.ProtocolError(P.OUT_OF_RANGE, f"{what} {jump * 1e3:.3f} mm from the present position "
+                                                  f"exceeds the following-error limit {fe * 1e3:.3f} mm; "
+                                                  f"use move, or raise [limits] following_error_m")
 
     def _need_active(self, cmd: str) -> None:
         st = self.state
@@ -283,19 +295,14 @@ class Service:
             result = {"xr": ref.last_m}
         elif cmd == "step":
             self._need_active(cmd)
-            jump = abs(a["target"] - loop.x_m)
-            fe = self.cfg.limits.following_error_m
-            if jump >= fe:   # the supervisor would trip on the step's first tick
-                raise P.ProtocolError(P.OUT_OF_RANGE, f"a step of {jump * 1e3:.3f} mm from the present position "
-                                                      f"exceeds the following-error limit {fe * 1e3:.3f} mm; "
-                                                      f"use move, or raise [limits] following_error_m")
+            self._check_jump("a step of", a["target"])
             ref.set(Step(ref.last_m, a["target"], t_next))
             result = {"t0": t_next, "k0": loop.k + 1}
         elif cmd == "move":
             self._need_active(cmd)
             seg = Move(ref.last_m, a["target"], a["v_max"], a["a_max"], t_next)
             ref.set(seg)
-            result = {"duration_s": seg.duration_s, "t0": t_next, "jerk_limited": False}
+            result = {"duration_s": seg.duration_s, "t0": t_next}
         elif cmd == "sine":
             self._need_active(cmd)
             off = a.get("offset", ref.last_m)
@@ -303,11 +310,14 @@ class Service:
             if abs(off) + a["amplitude"] > s:
                 raise P.ProtocolError(P.OUT_OF_RANGE, f"offset {off!r} m +- amplitude {a['amplitude']!r} m "
                                                       f"leaves the soft travel +-{s} m")
+            self._check_jump("the sine starts at its offset,", off)
             ref.set(Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0)))
             result = {"t0": t_next, "offset": off}
         elif cmd == "trajectory":
             self._need_active(cmd)
-            seg = Buffered(a["points"], a["dt"], t_next)
+            pts = a["points"]
+            self._check_jump("the first trajectory point is", float(pts[0]))
+            seg = Buffered(pts, a["dt"], t_next)
             ref.set(seg)
             result = {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
         elif cmd == "controller":
@@ -328,27 +338,39 @@ class Service:
         self._check_state_change()
         return result
 
-    def _poll_commands(self) -> None:
-        cmd = self.cmd
+    def _poll_channel(self, now_ns: int) -> None:
+        """At most commands_per_tick messages from the front-end (NOBLOCK)."""
+        ch = self.channel
         for _ in range(self.cfg.zmq.commands_per_tick):
-            try:
-                frames = cmd.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
+            frames = ch.recv()
+            if frames is None:
                 return
-            if len(frames) == 3 and frames[1] == b"":       # REQ client: [id, "", payload]
-                env, raw = frames[:2], frames[2]
-            elif len(frames) == 2:                          # DEALER client: [id, payload]
-                env, raw = frames[:1], frames[1]
-            else:
-                env, raw = frames[:1], None
-            if raw is None:
-                reply = P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame")
-            else:
-                reply = self.handle_raw(raw)
+            self._frontend_seen_ns = now_ns
+            if not self.frontend_connected:
+                self.frontend_connected = True
+                self.log.info("frontend_connected")
+                self._event("frontend_connected")
+            kind = frames[0]
+            if kind == K_HB or kind != K_REQ or len(frames) != 3:
+                continue
             try:
-                cmd.send_multipart(env + [P.pack(reply)], zmq.NOBLOCK)
-            except zmq.ZMQError:
-                pass  # the client is gone or stalled: never block the loop for it
+                body = P.unpack(frames[2])
+                req = P.Request(cmd=body["cmd"], id=body.get("id"), args=body.get("args") or {})
+            except Exception as exc:  # noqa: BLE001 - the front-end sent something broken: refuse it, carry on
+                reply = P.error_reply(None, P.INTERNAL, f"core could not read a request: {type(exc).__name__}")
+            else:
+                reply = self.execute_request(req)
+            ch.send_reply(frames[1], reply, self.status())
+
+    def _watch_frontend(self, now_ns: int) -> None:
+        """The front-end is gone (no message or heartbeat for frontend_timeout_s): the
+        core holds the stage (docs/service.md): the loop stays closed, an accepted
+        motion runs to its planned end, and a restarted front-end takes over."""
+        if self.frontend_connected and now_ns - self._frontend_seen_ns > self.frontend_timeout_ns:
+            self.frontend_connected = False
+            self.frontend_losses += 1
+            self.log.warning("frontend_lost", timeout_s=self.cfg.rt.frontend_timeout_s, state=self.state,
+                             x_m=self.loop.x_m, policy="hold")
 
     # -- the real-time loop ------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -368,11 +390,9 @@ class Service:
         process exit code. The amplifier is disabled with zero current on every path."""
         log = self.log
         try:
-            log.info("service_start", config=self.cfg.path, backend=self.cfg.loop.backend,
+            log.info("core_start", config=self.cfg.path, backend=self.cfg.loop.backend,
                      period_s=self.period_s, controller=self.law_name(), batch_ticks=self.batch_ticks,
-                     command=getattr(self, "command_endpoint", None),
-                     telemetry=getattr(self, "telemetry_endpoint", None),
-                     clock=type(self.clock).__name__)
+                     clock=type(self.clock).__name__, pid=os.getpid())
             if self.realtime:
                 rt = self.cfg.rt
                 self.rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze)
@@ -381,9 +401,9 @@ class Service:
             if seconds is not None and seconds > 0:
                 n = int(math.ceil(seconds / self.period_s))
                 max_ticks = n if max_ticks is None else min(max_ticks, n)
-            log.info("listening", command=getattr(self, "command_endpoint", None),
-                     telemetry=getattr(self, "telemetry_endpoint", None))
+            log.info("core_running")
             self._check_state_change()
+            self.in_loop = True
             self._loop(max_ticks)
         except BaseException as exc:  # noqa: BLE001 - the safe state first, then report
             self.supervisor.internal()
@@ -391,6 +411,7 @@ class Service:
             self.stop_reason = f"exception: {type(exc).__name__}: {exc}"
             log.error("tick_exception", error=repr(exc), traceback=traceback.format_exc(), tick=self.loop.k)
         finally:
+            self.in_loop = False
             self._shutdown()
         return self.exit_code
 
@@ -407,12 +428,13 @@ class Service:
         tick = self.loop.tick
         sup = self.supervisor
         B = self.batch_ticks
-        cmd_sock = self.cmd
-        pub = self.pub
-        sta_every = max(1, int(round(1.0 / (self.cfg.zmq.status_hz * period_s))))
+        ch = self.channel
+        readable = ch.readable if ch is not None else None
+        # status to the front-end: what it answers `status` with and judges state by
+        sta_every = max(1, int(round(1.0 / (self.cfg.rt.core_status_hz * period_s))))
         summary_every = max(1, int(round(self.cfg.rt.overrun_summary_s / period_s)))
-        POLLIN = zmq.POLLIN
-        EVENTS = zmq.EVENTS
+        stall_ns = int(self.cfg.rt.max_stall_s * 1e9)
+        max_catch_up = self.max_stall_ticks
         limit = max_ticks if max_ticks is not None else -1
         late_max = self.late_max_s
         comp_max = self.compute_max_s
@@ -429,11 +451,13 @@ class Service:
             # -- critical section: overrun policy, the tick ---------------------------
             skipped = 0
             if now - deadline >= T:           # its whole period has passed: skip, do not burst
+                if now - deadline > stall_ns:  # a stall, not an overrun: fault in this tick
+                    self._stall(now - deadline)
                 k, skipped = schedule(k, now, t0, T)
                 deadline = t0 + k * T
                 sup.note_overrun(k * period_s)
             late_s = (now - deadline) * 1e-9
-            tick(k, late_s, 0.0)
+            tick(k, late_s, 0.0, skipped if skipped <= max_catch_up else 0)
             c_s = (now_ns() - now) * 1e-9
             j = (rec.count - 1) % cap
             comp_arr[j] = c_s
@@ -459,13 +483,22 @@ class Service:
                 self._check_state_change()
             if rec.count - self.batch_start >= B:
                 self._close_batch(B)
-            if cmd_sock is not None and cmd_sock.getsockopt(EVENTS) & POLLIN:
-                self._poll_commands()
-            if n_run % sta_every == 0 and pub is not None:
-                pub.drain_subscriptions()
-                pub.status(self.status())
+            if readable is not None:
+                if readable():
+                    self._poll_channel(now)
+                if n_run % sta_every == 0:
+                    ch.send_status(self.status())
+                    self._watch_frontend(now)
             if n_run % summary_every == 0 and self._summary_overruns:
                 self._overrun_summary()
+
+    def _stall(self, late_ns: int) -> None:
+        """One wake-up later than max_stall_s: the drive has held a stale current that
+        long. While active that is a fault before this tick runs (zero current now)."""
+        self.stalls += 1
+        if self.axis.state == ACTIVE and self.supervisor.fault_code == FAULT_NONE:
+            self.supervisor.trip(FAULT_STALL, f"loop stalled {late_ns * 1e-6:.1f} ms "
+                                              f"(> max_stall_s {self.cfg.rt.max_stall_s * 1e3:g} ms)")
 
     def rebase_clock(self) -> None:
         """Make the next tick due one period from now, keeping the tick index (after
@@ -481,9 +514,10 @@ class Service:
         rec = self.recorder
         start = self.batch_start % rec.capacity
         self.batches_local += 1
-        if self.pub is not None:
+        if self.channel is not None:
             k0 = int(rec.arrays["k"][start])
-            self.pub.batch(k0, n, self.period_s, rec.arrays, start)
+            # seq = the batch's index: a batch the channel drops is a gap every client sees
+            self.channel.send_tlm(P.encode_tlm(self.batches_local - 1, k0, n, self.period_s, rec.arrays, start))
         self.batch_start += n
 
     def _overrun_summary(self) -> None:
@@ -513,8 +547,8 @@ class Service:
             self._check_state_change()
             st = self.status()
             self._event("shutdown", reason=self.stop_reason or "normal", exit_code=self.exit_code)
-            if self.pub is not None:
-                self.pub.status(st)
+            if self.channel is not None:
+                self.channel.send_status(st)
         except Exception as exc:  # noqa: BLE001 - reporting must not block the shutdown
             log.error("shutdown_report_failed", error=repr(exc))
             st = {}
@@ -532,22 +566,94 @@ class Service:
             log.error("axis_close_failed", error=repr(exc))
         final["axis_state_after_close"] = axis.state
         log.info("final_state", **final)
-        self._close_sockets()
+        if self.channel is not None:
+            self.channel.close()
 
 
 def _loggable(args: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for k, v in args.items():
-        if isinstance(v, list):
+        if isinstance(v, (list, tuple, bytes)) or hasattr(v, "__len__"):
             out[f"{k}_n"] = len(v)
         else:
             out[k] = v
     return out
 
 
-def serve(cfg: DeployConfig, seconds: float | None = None, realtime: bool = True) -> int:
-    svc = Service(cfg, realtime=realtime)
+class CoreLogWriter:
+    """structlog's logger for the core process: while the loop runs, each JSON line goes
+    to the front-end through the channel (NOBLOCK; a full channel drops the line and
+    counts it), so a stalled stderr or log file never stalls the tick. Before and after
+    the loop, and when no front-end takes the line then, it is written to `stream`."""
+
+    def __init__(self, channel: CoreChannel, stream: Any) -> None:
+        self.channel = channel
+        self.stream = stream
+        self.service: Service | None = None
+
+    def msg(self, message: str) -> None:
+        if self.channel.send_log(message):
+            return
+        svc = self.service
+        if svc is None or not svc.in_loop:
+            self.stream.write(message + "\n")
+            self.stream.flush()
+
+    log = debug = info = warn = warning = error = critical = exception = fatal = msg
+
+
+def wait_for_frontend(ch: CoreChannel, timeout_s: float) -> bool:
+    """Before the loop starts: wait until the front-end is connected (its heartbeat)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if ch.pull.poll(100):
+            if ch.recv() is not None:
+                return True
+    return False
+
+
+def core_main(argv: list[str] | None = None) -> int:
+    """The core process (`nctf serve` starts it): the loop and its channel."""
+    import argparse
+    import sys
+
+    import structlog
+
+    from controller import deploy_config
+    ap = argparse.ArgumentParser(prog="nctf-core")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--runtime-dir", required=True)
+    ap.add_argument("--seconds", type=float, default=0.0)
+    ap.add_argument("--log-file", default=None)
+    ap.add_argument("--no-rt", action="store_true")
+    ap.add_argument("--frontend-wait-s", type=float, default=60.0)
+    args = ap.parse_args(argv)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the launcher forwards SIGINT as SIGTERM
+    cfg = deploy_config.load(args.config)
+    stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
+    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max)
+    writer = CoreLogWriter(ch, stream)
+    log = structlog.wrap_logger(writer, processors=logs.PROCESSORS,
+                                wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[cfg.log.level]))
+    log = log.bind(process="core")
+    try:
+        svc = Service(cfg, realtime=not args.no_rt, channel=ch, log=log)
+    except Exception as exc:  # noqa: BLE001 - start-up failure: say why, exit non-zero
+        log.error("startup_failed", error=str(exc), kind=type(exc).__name__)
+        print(f"nctf serve: start-up failed: {exc}", file=sys.stderr)
+        ch.close(0)
+        return 2
+    writer.service = svc
     svc.install_signal_handlers()
-    return svc.run(seconds=seconds)
+    print("ready", flush=True)                          # the launcher starts the front-end now
+    if not wait_for_frontend(ch, args.frontend_wait_s):
+        log.error("startup_failed", error=f"no front-end within {args.frontend_wait_s} s")
+        svc._shutdown()
+        return 2
+    svc.frontend_connected = True
+    svc._frontend_seen_ns = svc.clock.now_ns()
+    return svc.run(seconds=args.seconds if args.seconds > 0 else None)
 
 
+if __name__ == "__main__":
+    raise SystemExit(core_main())

@@ -8,6 +8,8 @@ Times are loop times in s; positions in m.
 from __future__ import annotations
 
 import math
+from array import array
+from typing import Sequence
 
 
 class Segment:
@@ -124,8 +126,14 @@ class Move(Segment):
 class Buffered(Segment):
     """Points played at spacing `dt_s` with linear interpolation, then hold the last."""
 
-    def __init__(self, points_m: list[float], dt_s: float, t0_s: float) -> None:
-        self.points = tuple(float(p) for p in points_m)
+    def __init__(self, points_m: Sequence[float], dt_s: float, t0_s: float) -> None:
+        # a float64 ndarray (from the front-end's packed bytes) is copied at memcpy speed;
+        # indexing an array('d') gives plain floats in the tick
+        if hasattr(points_m, "tobytes"):
+            self.points = array("d")
+            self.points.frombytes(points_m.astype("=f8", copy=False).tobytes())
+        else:
+            self.points = array("d", points_m)
         self.dt_s = float(dt_s)
         self.t0_s = float(t0_s)
         self.final_m = self.points[-1]

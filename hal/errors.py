@@ -54,6 +54,7 @@ FAULT_FOLLOWING = 6       # following error limit
 FAULT_OVERRUN = 7         # too many deadline overruns
 FAULT_ESTOP = 8           # operator emergency stop
 FAULT_INTERNAL = 9        # exception in the tick
+FAULT_STALL = 10          # one wake-up later than [rt] max_stall_s
 
 FAULT_NAMES = {
     FAULT_NONE: "none",
@@ -66,4 +67,5 @@ FAULT_NAMES = {
     FAULT_OVERRUN: "overrun",
     FAULT_ESTOP: "estop",
     FAULT_INTERNAL: "internal",
+    FAULT_STALL: "stall",
 }

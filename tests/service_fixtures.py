@@ -29,7 +29,7 @@ class Harness:
     def __init__(self, clock=None, laws=None, **sections) -> None:
         self.log_stream = io.StringIO()
         self.clock = clock or VirtualClock()
-        self.svc = Service(sim_config(**sections), clock=self.clock, bind=False, laws=laws,
+        self.svc = Service(sim_config(**sections), clock=self.clock, laws=laws,
                            log=logs.logger_to(self.log_stream))
 
     def cmd(self, cmd, **args):

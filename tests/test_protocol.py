@@ -32,7 +32,10 @@ def test_valid_requests_are_normalised_to_floats():
     assert r.args == {"target": 0.0, "v_max": 0.01, "a_max": 1.0}
     assert all(type(v) is float for v in r.args.values())
     assert check({"cmd": "status"}).args == {}
-    assert check({"cmd": "trajectory", "dt": 1e-3, "points": [0, 1e-6, 2e-6]}).args["points"] == [0.0, 1e-6, 2e-6]
+    pts = check({"cmd": "trajectory", "dt": 1e-3, "points": [0, 1e-6, 2e-6]}).args["points"]
+    assert pts.dtype == np.float64 and pts.tolist() == [0.0, 1e-6, 2e-6]
+    packed = np.array([0.0, 1e-6, 2e-6], "<f8").tobytes()      # the same points packed (the client's form)
+    assert check({"cmd": "trajectory", "dt": 1e-3, "points": packed}).args["points"].tolist() == [0.0, 1e-6, 2e-6]
 
 
 @pytest.mark.parametrize("raw", [b"\xc1", b"", b"\x92\x01", b"\x81\xa3cmd"])

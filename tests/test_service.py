@@ -234,20 +234,30 @@ class RaisingLaw:
         return 1.0
 
 
-def test_exception_in_the_tick_disables_with_zero_current_and_exits_nonzero():
+def test_exception_in_the_tick_is_an_internal_fault_and_the_service_keeps_serving():
+    """Issue 11: no path of the tick raises out of it. A law that raises is fault
+    `internal` with zero current in that same tick, logged with its traceback after
+    write(); the service keeps its period and its clients, and a normal stop exits 0."""
     h = Harness(laws={"ar-cm": RaisingLaw()})
     h.ticks(5)
     h.cmd("enable")
     assert h.svc.axis.stage.applied_current_a == 0.0
-    code = h.svc.run(max_ticks=1000)
-    assert code == 70
+    h.ticks(100)
+    tr = h.trace()
+    bad = int(np.flatnonzero(tr["flags"] & FLAG_FAULT)[0])
+    assert tr["i"][bad] == 0.0 and np.all(tr["i"][bad:] == 0.0)
+    assert np.all(tr["i"][bad - 20:bad] == 1.0)             # the law's 1 A until it broke
+    st = h.cmd("status")["result"]
+    assert st["state"] == "fault" and st["fault"] == "internal" and st["ticks_run"] == 105
     axis = h.svc.axis
     assert axis.stage.applied_current_a == 0.0 and axis._pending_a == 0.0 and axis.state != ACTIVE
     assert h.svc.supervisor.fault_code == FAULT_INTERNAL
     ev = {e["event"]: e for e in h.log_events()}
-    assert "traceback" in ev["tick_exception"]
-    fin = ev["final_state"]
-    assert fin["applied_current_a"] == 0.0 and fin["commanded_current_a"] == 0.0 and fin["exit_code"] == 70
+    assert "law bug" in ev["tick_exception"]["traceback"]
+    code = h.svc.run(max_ticks=10)
+    assert code == 0
+    fin = [e for e in h.log_events() if e["event"] == "final_state"][-1]
+    assert fin["applied_current_a"] == 0.0 and fin["commanded_current_a"] == 0.0 and fin["exit_code"] == 0
     assert fin["axis_state"] in ("inactive", "fault")
 
 

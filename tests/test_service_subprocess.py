@@ -133,7 +133,7 @@ def test_plain_zmq_step_settles_no_batch_lost_sigterm_disables(tmp_path):
     fin = assert_safe_final_state(srv, 0)
     evt = [msgpack.unpackb(m[1]) for m in msgs if m[0] == b"evt"]
     assert [e["cmd"] for e in evt if e["kind"] == "command"] == ["enable", "step"]
-    assert {"state": "active", "previous": "inactive"}.items() <= next(e for e in evt if e["kind"] == "state").items()
+    assert next(e for e in evt if e["kind"] == "state" and e["state"] == "active")["previous"] == "inactive"
     assert np.all(np.diff([e["seq"] for e in evt]) == 1)
     tlm = [msgpack.unpackb(m[1]) for m in msgs if m[0] == b"tlm"]
     seqs = np.array([b["seq"] for b in tlm])

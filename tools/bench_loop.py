@@ -57,6 +57,7 @@ def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
     from controller import deploy_config, logs
     from controller import protocol as P
     from controller.rt import RtClock, setup_realtime, undo_realtime
+    from controller import channel as C
     from controller.service import Service
 
     cfg = deploy_config.load(config)
@@ -66,12 +67,13 @@ def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
     cfg = dataclasses.replace(cfg, zmq=dataclasses.replace(cfg.zmq, command="tcp://127.0.0.1:*",
                                                            telemetry="tcp://127.0.0.1:*", ring_batches=ring))
     log_stream = io.StringIO()
-    svc = Service(cfg, realtime=False, log=logs.logger_to(log_stream))
+    runtime = C.private_dir()
+    ch = C.CoreChannel(runtime, out_hwm=ring + 1000)
+    svc = Service(cfg, realtime=False, channel=ch, log=logs.logger_to(log_stream))
     sub_ctx = zmq.Context()
-    sub = sub_ctx.socket(zmq.SUB)                 # a subscriber that reads only at the end
-    sub.setsockopt(zmq.RCVHWM, ring + 10)
-    sub.setsockopt(zmq.SUBSCRIBE, b"tlm")
-    sub.connect(svc.telemetry_endpoint)
+    sub = sub_ctx.socket(zmq.PULL)                # the front-end's end, read only at the end
+    sub.setsockopt(zmq.RCVHWM, ring + 1000)
+    sub.connect(C.endpoints(runtime)[1])
     report = setup_realtime(cfg.rt.fifo_priority, cfg.rt.cpu, cfg.rt.mlockall, cfg.rt.gc_freeze) if rt else []
     clock = svc.clock
     try:
@@ -90,7 +92,7 @@ def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
         late, comp = tr["late"][-m:], tr["compute"][-m:]
         svc_overruns, svc_skipped = svc.supervisor.overruns - ovr0, svc.skipped_ticks - sk0
         state = svc.state
-        dropped = svc.pub.dropped[P.TOPIC_TLM] if svc.pub else 0
+        dropped = ch.dropped[C.K_TLM]
     finally:
         if rt:
             undo_realtime()
@@ -98,6 +100,8 @@ def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
         svc._shutdown()
         sub.close(0)
         sub_ctx.term()
+        import shutil
+        shutil.rmtree(runtime, ignore_errors=True)
     out = {
         "machine": {"uname": " ".join(platform.uname()), "nproc": os.cpu_count(),
                     "python": platform.python_version()},

@@ -1,12 +1,12 @@
-"""`nctf serve --config config/sim.toml`: the real-time controller service
-(controller.service) with the ZeroMQ endpoints of docs/protocol.md."""
+"""`nctf serve --config config/sim.toml`: the real-time controller service as two
+processes, the core (controller.service) and the front-end (controller.frontend) with
+the ZeroMQ endpoints of docs/protocol.md, started and supervised by
+controller.launcher."""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="config/sim.toml", help="deployment TOML file")
@@ -18,29 +18,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller import deploy_config, logs
+    from controller import deploy_config
+    from controller.launcher import serve
     from hal.errors import NctfError
 
     try:
-        cfg = deploy_config.load(args.config)
+        deploy_config.load(args.config)        # fail here, naming file and key, before any process starts
     except NctfError as exc:
         print(f"nctf serve: {exc}", file=sys.stderr)
         return 2
-    z = cfg.zmq
-    if args.command or args.telemetry:
-        z = dataclasses.replace(z, command=args.command or z.command, telemetry=args.telemetry or z.telemetry)
-    lg = cfg.log
-    if args.log_file is not None:
-        lg = dataclasses.replace(lg, file=args.log_file)
-    cfg = dataclasses.replace(cfg, zmq=z, log=lg)
-    logs.configure(cfg.log.level, cfg.log.file)
-    from controller.service import Service
-    log = logs.get("nctf.service")
-    try:
-        svc = Service(cfg, realtime=not args.no_rt, log=log)
-    except Exception as exc:  # noqa: BLE001 - start-up failure: say why, exit non-zero
-        log.error("startup_failed", error=str(exc), kind=type(exc).__name__)
-        print(f"nctf serve: start-up failed: {exc}", file=sys.stderr)
-        return 2
-    svc.install_signal_handlers()
-    return svc.run(seconds=args.seconds if args.seconds > 0 else None)
+    return serve(args.config, seconds=args.seconds, command=args.command, telemetry=args.telemetry,
+                 log_file=args.log_file, realtime=not args.no_rt)

@@ -40,3 +40,28 @@ class Law(ABC):
     def step(self, xr_m: float, x_m: float) -> float:
         """One period: reference and measured position [m] -> current command [A],
         already clamped to +-current_limit_a."""
+
+    def seed_current(self, current_a: float, xr_m: float, x_m: float) -> None:
+        """After reset(xr_m, x_m): set the integrator or observer so that the next
+        step at rest gives `current_a` (a bumpless law switch). Not tick-safe."""
+
+    def hold_output(self, current_a: float) -> None:
+        """The amplifier kept applying `current_a` (not what step() returned): laws that
+        feed their own past output back (the PDDO observer) take this one instead."""
+
+    def catch_up(self, xr0_m: float, xr1_m: float, x0_m: float, x1_m: float, missed: int, held_a: float) -> None:
+        """`missed` periods passed without a tick (an overrun) between the samples
+        (xr0, x0) and (xr1, x1), while the amplifier held `held_a`. Advance the law over
+        them so that the next step() sees one period of change, not missed + 1 (no
+        derivative kick) and the integrator integrates over the true interval: one
+        step per missed period on the linearly interpolated samples, outputs discarded.
+        Tick-safe; bounded by the stall limit (a longer gap is a fault)."""
+        n = missed + 1
+        dxr = (xr1_m - xr0_m) / n
+        dx = (x1_m - x0_m) / n
+        step = self.step
+        hold = self.hold_output
+        for j in range(1, n):
+            step(xr0_m + j * dxr, x0_m + j * dx)
+            hold(held_a)
+

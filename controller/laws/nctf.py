@@ -57,6 +57,13 @@ class NctfLaw(Law):
     def reference_jump(self, delta_m: float) -> None:
         self._d1.shift_input(delta_m)            # e jumps, e' and e'' do not
 
+    def seed_current(self, current_a: float, xr_m: float, x_m: float) -> None:
+        # at rest e' = e'' = 0, so i = Kp u_p + integral with u_p = -N(e): the integral
+        # that gives current_a (within the clamp)
+        lim = self.current_limit_a
+        i = min(max(current_a, -lim), lim)
+        self.integral = i - self._kp * self._nct(xr_m - x_m)
+
     def step(self, xr_m: float, x_m: float) -> float:
         e = xr_m - x_m
         de = self._d1.step(e)                    # e'  = D{e}   (eq. 3)

@@ -78,6 +78,16 @@ class PddoLaw(Law):
         self._i_prev = 0.0
         self.u_p1 = self.u_p2 = self.integral = 0.0
 
+    def seed_current(self, current_a: float, xr_m: float, x_m: float) -> None:
+        # at rest d_hat = -Q{i_prev} = -u0 in steady state, i = Kp e - d_hat: the u0
+        # that gives current_a
+        u0 = current_a - self._kp * (xr_m - x_m)
+        self._q_i.reset(u0)
+        self._i_prev = u0
+
+    def hold_output(self, current_a: float) -> None:
+        self._i_prev = current_a
+
     def reference_jump(self, delta_m: float) -> None:
         self._d.shift_input(delta_m)
 

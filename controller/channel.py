@@ -1,0 +1,148 @@
+"""The bounded channel between the real-time core and the front-end (docs/service.md,
+"Two processes"): two ZeroMQ PUSH/PULL pairs over ipc in a private directory.
+
+    front-end  --PUSH-->  core-in   (validated requests, heartbeats)
+    front-end  <--PULL--  core-out  (replies, tlm batches, events, status, log lines)
+
+The core binds both (it outlives a front-end; a restarted front-end connects again).
+Every send from the core is NOBLOCK against a bounded high-water mark: a full queue
+drops that message and counts it, it never waits. The core reads at most
+`commands_per_tick` messages per tick. Both sides run ZeroMQ's I/O thread, which
+holds no GIL, so the channel adds no Python thread to the core.
+
+Messages are multipart: [kind, ...] with kind one of the K_* bytes below; bodies
+are msgpack maps except tlm (the protocol's tlm payload, forwarded as is) and the
+fid (the front-end's opaque id of the client request).
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zmq
+
+K_REQ = b"req"     # front -> core: [K_REQ, fid, msgpack {cmd, id, args}]
+K_HB = b"hb"       # front -> core: [K_HB]            (the front-end is alive)
+K_REP = b"rep"     # core -> front: [K_REP, fid, msgpack reply, msgpack status]
+K_TLM = b"tlm"     # core -> front: [K_TLM, payload]  (protocol tlm payload, seq set by the core)
+K_EVT = b"evt"     # core -> front: [K_EVT, msgpack {kind, t, ...}]
+K_STA = b"sta"     # core -> front: [K_STA, msgpack status]
+K_LOG = b"log"     # core -> front: [K_LOG, one JSON log line]
+
+IN_NAME = "core-in"
+OUT_NAME = "core-out"
+
+
+def private_dir(base: str | None = None) -> Path:
+    """A fresh directory only this user can enter (0700) for the ipc sockets."""
+    root = base or os.environ.get("XDG_RUNTIME_DIR") or None
+    d = Path(tempfile.mkdtemp(prefix="nctf-", dir=root))
+    os.chmod(d, stat.S_IRWXU)
+    return d
+
+
+def endpoints(runtime_dir: str | Path) -> tuple[str, str]:
+    d = Path(runtime_dir)
+    return f"ipc://{d / IN_NAME}", f"ipc://{d / OUT_NAME}"
+
+
+def _pack(obj: Any) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+class CoreChannel:
+    """The core's end. `recv()` never blocks; every `send_*` never blocks."""
+
+    def __init__(self, runtime_dir: str | Path, out_hwm: int = 1000, in_hwm: int = 64) -> None:
+        in_ep, out_ep = endpoints(runtime_dir)
+        self.ctx = zmq.Context(io_threads=1)
+        self.pull = self.ctx.socket(zmq.PULL)
+        self.pull.setsockopt(zmq.RCVHWM, in_hwm)
+        self.pull.setsockopt(zmq.LINGER, 0)
+        self.pull.bind(in_ep)
+        self.push = self.ctx.socket(zmq.PUSH)
+        self.push.setsockopt(zmq.SNDHWM, out_hwm)
+        self.push.setsockopt(zmq.LINGER, 0)
+        self.push.bind(out_ep)
+        for ep in (in_ep, out_ep):                        # sockets: owner only
+            os.chmod(ep[len("ipc://"):], stat.S_IRUSR | stat.S_IWUSR)
+        self.dropped = {K_REP: 0, K_TLM: 0, K_EVT: 0, K_STA: 0, K_LOG: 0}
+        self.sent = {K_REP: 0, K_TLM: 0, K_EVT: 0, K_STA: 0, K_LOG: 0}
+
+    def readable(self) -> bool:
+        return bool(self.pull.getsockopt(zmq.EVENTS) & zmq.POLLIN)
+
+    def recv(self) -> list[bytes] | None:
+        try:
+            return self.pull.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            return None
+
+    def _send(self, kind: bytes, frames: tuple[bytes, ...]) -> bool:
+        try:
+            self.push.send_multipart((kind, *frames), zmq.NOBLOCK)
+        except zmq.ZMQError:       # Again (full or no front-end), or the context is closing
+            self.dropped[kind] += 1
+            return False
+        self.sent[kind] += 1
+        return True
+
+    def send_reply(self, fid: bytes, reply: dict[str, Any], status: dict[str, Any]) -> bool:
+        return self._send(K_REP, (fid, _pack(reply), _pack(status)))
+
+    def send_tlm(self, payload: bytes) -> bool:
+        return self._send(K_TLM, (payload,))
+
+    def send_event(self, msg: dict[str, Any]) -> bool:
+        return self._send(K_EVT, (_pack(msg),))
+
+    def send_status(self, status: dict[str, Any]) -> bool:
+        return self._send(K_STA, (_pack(status),))
+
+    def send_log(self, line: str) -> bool:
+        return self._send(K_LOG, (line.encode("utf-8", "replace"),))
+
+    def close(self, linger_ms: int = 1000) -> None:
+        """Close; what is queued gets `linger_ms` to reach the front-end."""
+        self.push.setsockopt(zmq.LINGER, linger_ms)
+        self.pull.close(0)
+        self.push.close()
+        self.ctx.term()
+
+
+class FrontChannel:
+    """The front-end's end: connects to a core's runtime directory."""
+
+    def __init__(self, runtime_dir: str | Path, ctx: zmq.Context, in_hwm: int = 64) -> None:
+        in_ep, out_ep = endpoints(runtime_dir)
+        self.push = ctx.socket(zmq.PUSH)
+        self.push.setsockopt(zmq.SNDHWM, in_hwm)       # requests in flight to the core, at most
+        self.push.setsockopt(zmq.LINGER, 0)
+        self.push.setsockopt(zmq.IMMEDIATE, 1)          # no queueing before the core is there
+        self.push.connect(in_ep)
+        self.pull = ctx.socket(zmq.PULL)
+        self.pull.setsockopt(zmq.LINGER, 0)
+        self.pull.connect(out_ep)
+
+    def send_request(self, fid: bytes, body: dict[str, Any]) -> bool:
+        """False when the core's queue is full (the caller answers busy)."""
+        try:
+            self.push.send_multipart((K_REQ, fid, _pack(body)), zmq.NOBLOCK)
+        except zmq.Again:
+            return False
+        return True
+
+    def heartbeat(self) -> None:
+        try:
+            self.push.send(K_HB, zmq.NOBLOCK)
+        except zmq.Again:
+            pass
+
+    def close(self) -> None:
+        self.push.close(0)
+        self.pull.close(0)

@@ -1,0 +1,366 @@
+"""The front-end process of the controller service (docs/service.md, "Two
+processes"): every socket that faces clients, all decoding and validation, rate
+limits, subscriptions, status and logging. It talks to the real-time core only
+through controller.channel, so nothing a client does reaches the loop except an
+already validated, compact request, at most `commands_per_tick` per period.
+
+    ROUTER (commands)  <- clients       XPUB (telemetry) -> subscribers
+          |  decode, validate, rate-limit, answer ping/status from the cached status
+          v
+    PUSH core-in  ---->  core  ---->  PULL core-out (replies, tlm, evt, sta, log lines)
+
+A subscriber that does not read loses its own messages (the XPUB drops per
+subscriber at its high-water mark; seq numbers show the gap), never anyone else's.
+Subscriptions are applied by hand (XPUB_MANUAL) and only for prefixes of the three
+topics, so a flood of distinct subscriptions costs nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import os
+import signal
+import sys
+import time
+from typing import Any
+
+import zmq
+
+from controller import channel as C
+from controller import protocol as P
+
+EXIT_CORE_LOST = 3
+TOPICS = (P.TOPIC_TLM, P.TOPIC_EVT, P.TOPIC_STA)
+CLIENT_IDLE_S = 10.0
+PENDING_TIMEOUT_S = 5.0
+
+
+def validate_request(raw: bytes, max_bytes: int, ranges: P.Ranges, state: str) -> tuple[Any, P.Request]:
+    """bytes -> (id, validated Request), or ProtocolError. The cheap state check of a
+    trajectory comes before its points are looked at (issue 11: a refused 100,000-point
+    upload must not cost its validation)."""
+    obj = P.decode_request(raw, max_bytes)
+    rid = P.request_id(obj)
+    try:
+        if obj.get("cmd") == "trajectory" and state != "active":
+            raise P.ProtocolError(P.WRONG_STATE, f"'trajectory' needs state active, state is {state}"
+                                  + (" (reset, then enable)" if state == "fault" else " (enable first)"))
+        return rid, P.validate(obj, ranges)
+    except P.ProtocolError as exc:
+        exc.rid = rid                  # the reply echoes the id of a request that was decoded
+        raise
+
+
+class TokenBucket:
+    __slots__ = ("rate", "burst", "tokens", "t_s")
+
+    def __init__(self, rate_hz: float, burst: int, now_s: float) -> None:
+        self.rate, self.burst, self.tokens, self.t_s = rate_hz, float(burst), float(burst), now_s
+
+    def take(self, now_s: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now_s - self.t_s) * self.rate)
+        self.t_s = now_s
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class FrontEnd:
+    def __init__(self, cfg: Any, runtime_dir: str, log: Any, log_stream: Any = None) -> None:
+        from controller.service import ranges_of
+        self.cfg = cfg
+        self.z = cfg.zmq
+        self.log = log
+        self.log_stream = log_stream
+        self.ranges = ranges_of(cfg)
+        self.ctx = zmq.Context(io_threads=1)
+        z = self.z
+        cmd = self.ctx.socket(zmq.ROUTER)
+        cmd.setsockopt(zmq.LINGER, 0)
+        cmd.setsockopt(zmq.SNDHWM, 1000)
+        cmd.setsockopt(zmq.RCVHWM, 1000)
+        cmd.setsockopt(zmq.MAXMSGSIZE, 4 * z.max_request_bytes)   # beyond this the peer is dropped
+        cmd.bind(z.command)
+        pub = self.ctx.socket(zmq.XPUB)
+        pub.setsockopt(zmq.SNDHWM, z.telemetry_hwm)      # per subscriber; beyond it only that one loses
+        pub.setsockopt(zmq.XPUB_MANUAL, 1)
+        pub.setsockopt(zmq.LINGER, 500)
+        pub.setsockopt(zmq.MAXMSGSIZE, 1024)             # a subscription is short
+        pub.bind(z.telemetry)
+        self.cmd, self.pub = cmd, pub
+        self.command_endpoint = cmd.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.telemetry_endpoint = pub.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.core = C.FrontChannel(runtime_dir, self.ctx, in_hwm=z.pending_max)
+        self.status: dict[str, Any] = {"state": "inactive"}
+        self.core_seen_s = 0.0
+        self.core_ever_seen = False
+        self.pending: dict[bytes, tuple[list[bytes], float]] = {}
+        self._fids = itertools.count(1)
+        self.clients: dict[bytes, TokenBucket] = {}
+        self.subscriptions = 0
+        self.seq = {P.TOPIC_EVT: 0, P.TOPIC_STA: 0}
+        self.counters = {"requests": 0, "busy": 0, "refused": 0, "forwarded": 0, "subscriptions_ignored": 0,
+                         "tlm_forwarded": 0, "core_logs": 0}
+        self.stop_requested = False
+        self.stop_reason = ""
+        self.exit_code = 0
+
+    # -- client requests ------------------------------------------------------------------------
+    def _reply(self, env: list[bytes], reply: dict[str, Any]) -> None:
+        try:
+            self.cmd.send_multipart(env + [P.pack(reply)], zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass                                        # the client is gone or stalled
+
+    def _client_ok(self, ident: bytes, now_s: float) -> str:
+        """'' or why this client is refused with busy."""
+        b = self.clients.get(ident)
+        if b is None:
+            if len(self.clients) >= self.z.max_clients:
+                for k in [k for k, v in self.clients.items() if now_s - v.t_s > CLIENT_IDLE_S]:
+                    del self.clients[k]
+                if len(self.clients) >= self.z.max_clients:
+                    return f"{len(self.clients)} clients connected, at most [zmq] max_clients = {self.z.max_clients}"
+            b = self.clients[ident] = TokenBucket(self.z.client_rate_hz, self.z.client_burst, now_s)
+        if not b.take(now_s):
+            return f"more than {self.z.client_rate_hz:g} requests/s (burst {self.z.client_burst}) from this client"
+        return ""
+
+    def handle(self, frames: list[bytes], now_s: float) -> None:
+        self.counters["requests"] += 1
+        if len(frames) == 3 and frames[1] == b"":       # REQ client: [id, "", payload]
+            env, raw = frames[:2], frames[2]
+        elif len(frames) == 2:                          # DEALER client: [id, payload]
+            env, raw = frames[:1], frames[1]
+        else:
+            self._reply(frames[:1], P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame"))
+            return
+        why = self._client_ok(env[0], now_s)
+        if why:
+            self.counters["busy"] += 1
+            self._reply(env, P.error_reply(None, P.BUSY, why))
+            return
+        rid = None
+        try:
+            rid, req = validate_request(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"))
+        except P.ProtocolError as exc:
+            rid = getattr(exc, "rid", None)
+            self.counters["refused"] += 1
+            self.log.info("command_refused", code=exc.code, message=exc.message, id=rid)
+            self._reply(env, P.error_reply(rid, exc.code, exc.message))
+            return
+        except Exception as exc:  # noqa: BLE001 - a bug in validation: report it, keep serving
+            self.log.error("validation_internal_error", error=repr(exc))
+            self._reply(env, P.error_reply(rid, P.INTERNAL, f"{type(exc).__name__}: {exc}"))
+            return
+        if not self.core_ever_seen:
+            self.counters["busy"] += 1
+            self._reply(env, P.error_reply(rid, P.BUSY, "the real-time core is not running yet"))
+            return
+        if req.cmd == "ping":
+            self._reply(env, P.ok_reply(rid, {"time_s": time.time(), "monotonic_s": time.monotonic(),
+                                              "tick": self.status.get("tick", -1)}))
+            return
+        if req.cmd == "status":
+            self._reply(env, P.ok_reply(rid, self.status_reply()))
+            return
+        if len(self.pending) >= self.z.pending_max:
+            self.counters["busy"] += 1
+            self._reply(env, P.error_reply(rid, P.BUSY, f"{len(self.pending)} requests wait for the core, "
+                                                        f"at most [zmq] pending_max = {self.z.pending_max}"))
+            return
+        args = dict(req.args)
+        if "points" in args:
+            args["points"] = args["points"].astype("<f8", copy=False).tobytes()   # packed for the core
+        fid = next(self._fids).to_bytes(8, "little")
+        if not self.core.send_request(fid, {"cmd": req.cmd, "id": req.id, "args": args}):
+            self.counters["busy"] += 1
+            self._reply(env, P.error_reply(rid, P.BUSY, "the core's request queue is full"))
+            return
+        self.counters["forwarded"] += 1
+        self.pending[fid] = (env, now_s)
+
+    def status_reply(self) -> dict[str, Any]:
+        out = dict(self.status)
+        out["frontend"] = {**self.counters, "pending": len(self.pending), "clients": len(self.clients),
+                           "subscriptions": self.subscriptions, "pid": os.getpid()}
+        return out
+
+    # -- from the core ----------------------------------------------------------------------------
+    def _publish(self, topic: bytes, payload: bytes) -> None:
+        try:
+            self.pub.send_multipart((topic, payload), zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass                      # XPUB without NODROP drops per subscriber; EAGAIN does not happen
+
+    def publish_event(self, msg: dict[str, Any]) -> None:
+        s = self.seq[P.TOPIC_EVT]
+        self.seq[P.TOPIC_EVT] = s + 1
+        self._publish(P.TOPIC_EVT, P.pack({"v": P.VERSION, "seq": s, **msg}))
+
+    def publish_status(self) -> None:
+        s = self.seq[P.TOPIC_STA]
+        self.seq[P.TOPIC_STA] = s + 1
+        self._publish(P.TOPIC_STA, P.pack({"v": P.VERSION, "seq": s, **self.status_reply()}))
+
+    def from_core(self, frames: list[bytes], now_s: float) -> None:
+        self.core_seen_s = now_s
+        kind = frames[0]
+        if kind == C.K_TLM:
+            self.counters["tlm_forwarded"] += 1
+            self._publish(P.TOPIC_TLM, frames[1])
+        elif kind == C.K_REP:
+            self.status = P.unpack(frames[3])
+            self.core_ever_seen = True
+            env = self.pending.pop(frames[1], None)
+            if env is not None:
+                self._reply(env[0], P.unpack(frames[2]))
+        elif kind == C.K_STA:
+            self.status = P.unpack(frames[1])
+            self.core_ever_seen = True         # ready: a full status is here
+        elif kind == C.K_EVT:
+            self.publish_event(P.unpack(frames[1]))
+        elif kind == C.K_LOG:
+            self.counters["core_logs"] += 1
+            if self.log_stream is not None:
+                self.log_stream.write(frames[1].decode("utf-8", "replace") + "\n")
+                self.log_stream.flush()
+
+    # -- subscriptions ------------------------------------------------------------------------------
+    def subscription(self, msg: bytes) -> None:
+        """XPUB_MANUAL: apply a (un)subscription only for a prefix of a known topic."""
+        if not msg or msg[0] not in (0, 1):
+            return
+        topic = msg[1:]
+        if not any(t.startswith(topic) for t in TOPICS):
+            self.counters["subscriptions_ignored"] += 1
+            return
+        if msg[0] == 1:
+            if self.subscriptions >= self.z.max_subscriptions:
+                self.counters["subscriptions_ignored"] += 1
+                return
+            self.pub.setsockopt(zmq.SUBSCRIBE, topic)
+            self.subscriptions += 1
+        else:
+            self.pub.setsockopt(zmq.UNSUBSCRIBE, topic)
+            self.subscriptions = max(0, self.subscriptions - 1)
+
+    # -- the loop -----------------------------------------------------------------------------------
+    def run(self, core_timeout_s: float = 2.0) -> int:
+        poller = zmq.Poller()
+        poller.register(self.cmd, zmq.POLLIN)
+        poller.register(self.pub, zmq.POLLIN)
+        poller.register(self.core.pull, zmq.POLLIN)
+        sta_every_s = 1.0 / self.z.status_hz
+        next_sta = next_hb = time.monotonic()
+        listening = False
+        core_lost = False
+        while not self.stop_requested:
+            events = dict(poller.poll(10))
+            now = time.monotonic()
+            if self.core.pull in events:
+                for _ in range(1000):
+                    try:
+                        frames = self.core.pull.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    self.from_core(frames, now)
+            if self.cmd in events:
+                for _ in range(100):
+                    try:
+                        frames = self.cmd.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    self.handle(frames, now)
+            if self.pub in events:
+                for _ in range(1000):
+                    try:
+                        self.subscription(self.pub.recv(zmq.NOBLOCK))
+                    except zmq.Again:
+                        break
+            if not listening and self.core_ever_seen:
+                listening = True          # ready: the core runs and its status is here
+                self.log.info("listening", command=self.command_endpoint, telemetry=self.telemetry_endpoint,
+                              pid=os.getpid())
+            if now >= next_hb:
+                self.core.heartbeat()
+                next_hb = now + 0.1
+                for fid in [f for f, (_, t) in self.pending.items() if now - t > PENDING_TIMEOUT_S]:
+                    env, _ = self.pending.pop(fid)
+                    self._reply(env, P.error_reply(None, P.BUSY, f"the core did not answer within {PENDING_TIMEOUT_S} s"))
+            if now >= next_sta:
+                next_sta = now + sta_every_s
+                if self.core_ever_seen:
+                    self.publish_status()
+            if self.core_ever_seen and now - self.core_seen_s > core_timeout_s:
+                core_lost = True
+                break
+        if core_lost:
+            self.log.error("core_lost", detail=f"no message from the real-time core for {core_timeout_s} s")
+            self.publish_event({"kind": "core_lost", "t": now})
+            self.exit_code = EXIT_CORE_LOST
+        else:
+            self.drain_core(0.5)
+        self.close()
+        return self.exit_code
+
+    def drain_core(self, seconds: float) -> None:
+        """After a stop: what the core still sent (its final log lines), for a while."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if not self.core.pull.poll(50):
+                continue
+            try:
+                self.from_core(self.core.pull.recv_multipart(zmq.NOBLOCK), time.monotonic())
+            except zmq.Again:
+                pass
+
+    def close(self) -> None:
+        self.core.close()
+        self.cmd.close(0)
+        self.pub.close()
+        self.ctx.term()
+
+
+# -- process entry ----------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="nctf-frontend")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--runtime-dir", required=True)
+    ap.add_argument("--command", default=None)
+    ap.add_argument("--telemetry", default=None)
+    ap.add_argument("--log-file", default=None)
+    args = ap.parse_args(argv)
+    from controller import deploy_config, logs
+    cfg = deploy_config.load(args.config)
+    z = dataclasses.replace(cfg.zmq, command=args.command or cfg.zmq.command,
+                            telemetry=args.telemetry or cfg.zmq.telemetry)
+    cfg = dataclasses.replace(cfg, zmq=z)
+    stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
+    log = logs.get("nctf.frontend")
+    if cfg.rt.frontend_cpu >= 0 and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {cfg.rt.frontend_cpu})
+        except OSError as exc:
+            log.warning("frontend_pin_failed", cpu=cfg.rt.frontend_cpu, error=str(exc))
+    try:
+        fe = FrontEnd(cfg, args.runtime_dir, log, stream)
+    except zmq.ZMQError as exc:
+        log.error("frontend_bind_failed", error=str(exc), command=z.command, telemetry=z.telemetry)
+        print(f"nctf serve: front-end cannot bind: {exc}", file=sys.stderr)
+        return 2
+
+    def stop(signum: int, frame: Any) -> None:  # noqa: ARG001
+        fe.stop_requested = True
+        fe.stop_reason = signal.Signals(signum).name
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the launcher decides; Ctrl-C reaches it too
+    return fe.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

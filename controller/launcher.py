@@ -1,0 +1,154 @@
+"""`nctf serve`: start the real-time core and the front-end as two processes with one
+config, supervise them, give one exit code (docs/service.md, "Two processes").
+
+- The core starts first (it configures the devices and binds the channel in a
+  private 0700 directory), then the front-end (it binds the client sockets).
+- SIGTERM or SIGINT: the core is stopped first (it disables the amplifier with zero
+  current and reports), then the front-end, which forwards the core's last lines.
+- The front-end dies: the core holds the stage; the front-end is started again (at
+  most `RESTARTS_PER_MINUTE` times a minute) and takes over.
+- The core dies: the front-end reports `core_lost` to clients and exits; the exit code
+  is the core's (non-zero).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from controller import channel as C
+
+RESTARTS_PER_MINUTE = 5
+EXIT_STARTUP = 2
+
+
+class Launcher:
+    def __init__(self, config: str, *, seconds: float = 0.0, command: str | None = None,
+                 telemetry: str | None = None, log_file: str | None = None, realtime: bool = True) -> None:
+        self.config = str(Path(config).resolve())
+        self.seconds = seconds
+        self.command = command
+        self.telemetry = telemetry
+        self.log_file = log_file
+        self.realtime = realtime
+        self.runtime_dir = C.private_dir()
+        self.core: subprocess.Popen | None = None
+        self.front: subprocess.Popen | None = None
+        self.stop_signal = 0
+        self.restarts: list[float] = []
+
+    # -- logging (a few lines, the launcher's own) -------------------------------------------
+    def _log(self, event: str, **kw: Any) -> None:
+        line = json.dumps({"event": event, "process": "launcher", "level": "info", **kw})
+        if self.log_file:
+            with open(self.log_file, "a", encoding="utf-8") as f:
+                f.write(line + "\n")
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    # -- processes --------------------------------------------------------------------------
+    def _common(self) -> list[str]:
+        out = ["--config", self.config, "--runtime-dir", str(self.runtime_dir)]
+        if self.log_file is not None:
+            out += ["--log-file", self.log_file]
+        return out
+
+    def start_core(self) -> bool:
+        cmd = [sys.executable, "-m", "controller.service", *self._common()]
+        if self.seconds > 0:
+            cmd += ["--seconds", repr(self.seconds)]
+        if not self.realtime:
+            cmd += ["--no-rt"]
+        self.core = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        line = self.core.stdout.readline() if self.core.stdout else ""
+        if line.strip() != "ready":
+            self.core.wait()
+            return False
+        return True
+
+    def start_front(self) -> None:
+        cmd = [sys.executable, "-m", "controller.frontend", *self._common()]
+        if self.command:
+            cmd += ["--command", self.command]
+        if self.telemetry:
+            cmd += ["--telemetry", self.telemetry]
+        self.front = subprocess.Popen(cmd)
+        self._log("frontend_started", pid=self.front.pid)
+
+    def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        self.stop_signal = signum
+
+    # -- supervision ------------------------------------------------------------------------
+    def run(self) -> int:
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+        try:
+            if not self.start_core():
+                return self.core.returncode if self.core and self.core.returncode else EXIT_STARTUP
+            self._log("core_started", pid=self.core.pid, runtime_dir=str(self.runtime_dir))
+            self.start_front()
+            return self._supervise()
+        finally:
+            for p in (self.core, self.front):
+                if p is not None and p.poll() is None:
+                    p.kill()
+                    p.wait()
+            shutil.rmtree(self.runtime_dir, ignore_errors=True)
+
+    def _supervise(self) -> int:
+        core, front = self.core, self.front
+        assert core is not None and front is not None
+        while True:
+            if self.stop_signal:
+                self._log("stopping", signal=signal.Signals(self.stop_signal).name)
+                core.send_signal(self.stop_signal)       # the core reports the signal it was stopped by
+                rc = _wait(core, 15.0)
+                self._stop_front(5.0)
+                return rc
+            rc_core = core.poll()
+            if rc_core is not None:
+                if rc_core != 0:
+                    self._log("core_exited", exit_code=rc_core)
+                    _wait(self.front, 5.0)          # it reports core_lost and exits by itself
+                self._stop_front(5.0)
+                return rc_core
+            if self.front is not None and self.front.poll() is not None:
+                rc_front = self.front.returncode
+                now = time.monotonic()
+                self.restarts = [t for t in self.restarts if now - t < 60.0]
+                self._log("frontend_exited", exit_code=rc_front, restarts_last_minute=len(self.restarts))
+                if len(self.restarts) >= RESTARTS_PER_MINUTE or rc_front == 2:
+                    # it cannot bind, or keeps dying: stop the service safely
+                    core.send_signal(signal.SIGTERM)
+                    rc = _wait(core, 15.0)
+                    return rc or rc_front or 1
+                self.restarts.append(now)
+                self.start_front()
+            time.sleep(0.05)
+
+    def _stop_front(self, timeout_s: float) -> None:
+        if self.front is not None and self.front.poll() is None:
+            self.front.send_signal(signal.SIGTERM)
+            _wait(self.front, timeout_s)
+
+
+def _wait(p: subprocess.Popen | None, timeout_s: float) -> int:
+    if p is None:
+        return 0
+    try:
+        return p.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.wait()
+
+
+def serve(config: str, **kw: Any) -> int:
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    return Launcher(config, **kw).run()
