@@ -146,3 +146,15 @@ class FrontChannel:
     def close(self) -> None:
         self.push.close(0)
         self.pull.close(0)
+
+
+def die_with_parent(sig: int = 15) -> None:
+    """Linux: get `sig` (SIGTERM) when the launcher dies, even by SIGKILL, so that the
+    core disables the amplifier and the front-end closes its ports (PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, sig, 0, 0, 0)        # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+

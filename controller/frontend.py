@@ -334,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--telemetry", default=None)
     ap.add_argument("--log-file", default=None)
     args = ap.parse_args(argv)
+    C.die_with_parent()
     from controller import deploy_config, logs
     cfg = deploy_config.load(args.config)
     z = dataclasses.replace(cfg.zmq, command=args.command or cfg.zmq.command,

@@ -110,10 +110,13 @@ class Launcher:
                 self._log("stopping", signal=signal.Signals(self.stop_signal).name)
                 core.send_signal(self.stop_signal)       # the core reports the signal it was stopped by
                 rc = _wait(core, 15.0)
+                rc = 128 - rc if rc < 0 else rc
                 self._stop_front(5.0)
                 return rc
             rc_core = core.poll()
             if rc_core is not None:
+                if rc_core < 0:                        # killed by a signal: the shell's convention
+                    rc_core = 128 - rc_core
                 if rc_core != 0:
                     self._log("core_exited", exit_code=rc_core)
                     _wait(self.front, 5.0)          # it reports core_lost and exits by itself

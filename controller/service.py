@@ -628,7 +628,10 @@ def core_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-rt", action="store_true")
     ap.add_argument("--frontend-wait-s", type=float, default=60.0)
     args = ap.parse_args(argv)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the launcher forwards SIGINT as SIGTERM
+    from controller.channel import die_with_parent
+    die_with_parent()
+    if os.getppid() == 1:                              # the launcher is already gone
+        return 1
     cfg = deploy_config.load(args.config)
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
     ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max)

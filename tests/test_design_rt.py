@@ -204,9 +204,22 @@ def design_cmd(env, out: Path) -> list[str]:
     return NCTF + ["design", "--config", str(env["config"]), "--out", str(out), "--figure", ""]
 
 
+def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 3) -> subprocess.CompletedProcess:
+    """What a user does when `nctf design` says the record shows a device stall: repeat
+    it (the refusal itself is the tool's correct answer to a stalled record; on a busy
+    shared CI machine the emulator process is stalled for tens of ms now and then). The
+    table is moved back to the start between tries; any other failure fails at once."""
+    for _ in range(tries):
+        r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        if r.returncode == 0 or "device stall" not in r.stderr:
+            return r
+        assert emulator["ctl"]("set_position 0.0") == "ok"
+    return r
+
+
 def test_emulated_hw_design(emulator):
     out = emulator["tmp"] / "design.toml"
-    r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = run_design_repeating_after_a_stall(emulator, out)
     assert r.returncode == 0, r.stderr[-3000:]
     d = load_design(out)
     assert d.gain_m_per_s2_per_a == pytest.approx(K_TRUE, rel=0.05)

@@ -9,6 +9,7 @@ No timing assertions: generous timeouts, waits on conditions (status polls)."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import select
 import signal
@@ -392,11 +393,14 @@ def test_a_killed_service_leaves_the_drive_disabled_by_its_watchdog(stack):
         c.sine(0.5e-3, 2.0)                            # a current is flowing
         wait_for(lambda: abs(emu_status(ctl)["applied_current_a"]) > 1e-4, 10, "current in the coil")
         assert emu_status(ctl)["drive_state"] == "operation enabled"
-        stack["svc"].kill()
-        stack["svc"].wait(10)
+        core_pid = stack["log"].find("core_started")["pid"]   # the real-time core process of `nctf serve`
+        os.kill(core_pid, signal.SIGKILL)
         st = wait_for(lambda: (s := emu_status(ctl))["drive_state"] != "operation enabled" and s, 5,
                       "the drive's watchdog")
         assert st["applied_current_a"] == 0.0, st
         assert "fault" in st["drive_state"], st
+        # the front-end reports the lost core and `nctf serve` exits non-zero (128 + SIGKILL)
+        assert stack["svc"].wait(20) == 128 + signal.SIGKILL
+        assert stack["log"].find("core_lost") is not None
     finally:
         c.close()
