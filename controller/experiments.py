@@ -10,25 +10,40 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.design_data import NctfDesign
+from controller.feedforward import Feedforward, FeedforwardDesign
 from controller.laws.registry import make_law
 from controller.loop import ControlLoop, run_virtual
 from controller.metrics import sine_metrics, step_metrics
 from controller.recorder import Recorder
 from controller.supervisor import Limits, Supervisor
-from controller.trajectory import Reference, Sine, Step
+from controller.trajectory import Move, Reference, Sine, Step
 from hal.registry import make_axis
 from sim_backend.params import StageParams
 
 
+#: the suffix of a controller name that switches the feedforward on ("ar-cm+ff")
+FF_SUFFIX = "+ff"
+
+
+def split_controller(name: str) -> tuple[str, bool]:
+    """"ar-cm+ff" -> ("ar-cm", True); "ar-cm" -> ("ar-cm", False)."""
+    if name.endswith(FF_SUFFIX):
+        return name[: -len(FF_SUFFIX)], True
+    return name, False
+
+
 @dataclass(frozen=True)
 class Input:
-    """A reference input: kind "step" (height_m) or "sine" (amplitude_m, frequency_hz)."""
+    """A reference input: kind "step" (height_m), "sine" (amplitude_m, frequency_hz)
+    or "move" (height_m with v_max_m_per_s and a_max_m_per_s2: a trapezoidal move)."""
     name: str
     kind: str
     height_m: float = 0.0
     amplitude_m: float = 0.0
     frequency_hz: float = 0.0
     record_s: float = 1.8
+    v_max_m_per_s: float = 0.0
+    a_max_m_per_s2: float = 0.0
 
 
 #: the paper's inputs (section 4, Fig. 3b/3c)
@@ -68,14 +83,19 @@ def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo:
 
 
 def simulate(controller: str, params: StageParams, design: NctfDesign, pddo: dict, inp: Input,
-             seed: int = 0, period_s: float = 400e-6, settle_s: float = 0.0) -> dict[str, np.ndarray]:
+             seed: int = 0, period_s: float = 400e-6, settle_s: float = 0.0,
+             feedforward: FeedforwardDesign | None = None) -> dict[str, np.ndarray]:
     """A closed-loop run of law `controller` on the emulated stage `params` (any
     StageParams, e.g. with friction switched off) under the virtual clock. Returns the
-    trace (SI arrays t, xr, x, e, i, u_p1, u_p2, integral, flags) from the instant the
-    input starts (t = 0)."""
+    trace (SI arrays t, xr, x, e, i, u_p1, u_p2, integral, i_ff, flags) from the instant
+    the input starts (t = 0). A controller name ending in "+ff" ("ar-cm+ff") is that law
+    with the feedforward of `feedforward` switched on (beyond the paper)."""
+    law_name, with_ff = split_controller(controller)
+    if with_ff and feedforward is None:
+        raise ValueError(f"{controller}: no feedforward design given (the design file has no [feedforward])")
     axis = make_axis("sim", {}, params=params, seed=seed)
     axis.configure(period_s)
-    law = make_law(controller, design=design, pddo=pddo, period_s=period_s,
+    law = make_law(law_name, design=design, pddo=pddo, period_s=period_s,
                    current_limit_a=params.current_limit_a)
     n_settle = int(round(settle_s / period_s))
     n_run = int(round(inp.record_s / period_s))
@@ -84,11 +104,15 @@ def simulate(controller: str, params: StageParams, design: NctfDesign, pddo: dic
     # a step input is a following error by design: the limit only guards against runaway here
     sup = Supervisor(axis, Limits(following_error_m=15e-3))
     loop = ControlLoop(axis, law, ref, sup, rec, period_s)
+    if with_ff:
+        loop.set_feedforward(Feedforward(feedforward, period_s), True)
     loop.enable()
     t0 = n_settle * period_s
     x0 = params.initial_position_m
     if inp.kind == "step":
         ref.set(Step(x0, x0 + inp.height_m, t0))
+    elif inp.kind == "move":
+        ref.set(Move(x0, x0 + inp.height_m, inp.v_max_m_per_s, inp.a_max_m_per_s2, t0))
     else:
         ref.set(Sine(x0, inp.amplitude_m, inp.frequency_hz, t0))
     try:

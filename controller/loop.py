@@ -1,7 +1,8 @@
 """The fixed-period control loop: the tick that the real-time service and the virtual
 clock both run (architecture.md, "The tick"):
 
-    x = axis.read(); xr = reference.next(t); i = law.step(xr, x);
+    x = axis.read(); xr = reference.next(t); [law.ff_a = feedforward.current(ahead)];
+    i = law.step(xr, x);
     i = supervisor.check(xr, x, i); axis.write(i); recorder.record(...)
 
 The virtual clock (`run_virtual`) never sleeps: tick k is at t = k T exactly, so a run
@@ -13,6 +14,7 @@ from __future__ import annotations
 from hal.errors import FAULT_NONE
 from hal.interfaces import ACTIVE, Axis
 
+from controller.feedforward import Feedforward
 from controller.laws.base import Law
 from controller.recorder import FLAG_ACTIVE, FLAG_FAULT, Recorder
 from controller.supervisor import Supervisor
@@ -21,7 +23,7 @@ from controller.trajectory import Reference
 
 class ControlLoop:
     def __init__(self, axis: Axis, law: Law, reference: Reference, supervisor: Supervisor,
-                 recorder: Recorder, period_s: float) -> None:
+                 recorder: Recorder, period_s: float, feedforward: Feedforward | None = None) -> None:
         self.axis = axis
         self.law = law
         self.reference = reference
@@ -32,12 +34,18 @@ class ControlLoop:
         self.xr_m = 0.0      # last reference
         self.current_a = 0.0 # last current written
         self.k = -1          # last tick index run
+        #: optional feedforward from the reference (beyond the paper); on when .enabled
+        self.feedforward: Feedforward | None = None
+        if feedforward is not None:
+            self.set_feedforward(feedforward, feedforward.enabled)
 
     # -- outside the tick ----------------------------------------------------------
     def enable(self) -> None:
         """Hold the present position and energise: no jump in reference or current."""
         self.reference.reset(self.x_m)
         self.law.reset(self.x_m, self.x_m)
+        if self.feedforward is not None:
+            self.feedforward.reset(self.x_m)
         self.axis.enable()
 
     def disable(self) -> None:
@@ -46,7 +54,32 @@ class ControlLoop:
 
     def set_law(self, law: Law) -> None:
         law.reset(self.reference.last_m, self.x_m)
+        law.ff_a = self.law.ff_a
         self.law = law
+
+    def set_feedforward(self, ff: Feedforward | None, enabled: bool) -> None:
+        """Install / switch the feedforward (outside the tick). Switching on starts its
+        friction model at rest at the present reference; off sets i_ff to 0."""
+        if ff is None:
+            if enabled:
+                raise ValueError("feedforward: no feedforward design to switch on")
+            self.feedforward = None
+            self.law.ff_a = 0.0
+            self.reference.set_preview(0.0)
+            return
+        if enabled and not ff.enabled:
+            ff.reset(self.reference.last_m)
+        ff.enabled = bool(enabled)
+        self.feedforward = ff
+        self.reference.set_preview(ff.lead_s if enabled else 0.0)
+        if not enabled:
+            ff.current_a = 0.0
+            self.law.ff_a = 0.0
+
+    @property
+    def feedforward_on(self) -> bool:
+        ff = self.feedforward
+        return ff is not None and ff.enabled
 
     # -- the tick -------------------------------------------------------------------
     def tick(self, k: int, late_s: float = 0.0, compute_s: float = 0.0) -> float:
@@ -57,6 +90,9 @@ class ControlLoop:
         ref = self.reference
         xr = ref.next(t_s)
         law = self.law
+        ff = self.feedforward
+        if ff is not None and ff.enabled:
+            law.ff_a = ff.current(ref.ahead)     # i_ff from xr, xr', xr'' ahead (controller.feedforward)
         if axis.state == ACTIVE and axis.fault_code == FAULT_NONE:
             if ref.jump_m != 0.0:
                 law.reference_jump(ref.jump_m)   # a step input is not differentiated
@@ -74,7 +110,8 @@ class ControlLoop:
         code = sup.fault_code
         if code != FAULT_NONE:
             flags |= FLAG_FAULT | (code << 8)
-        self.recorder.record(k, t_s, xr, x, i, law.u_p1, law.u_p2, law.integral, late_s, compute_s, flags)
+        self.recorder.record(k, t_s, xr, x, i, law.u_p1, law.u_p2, law.integral, law.ff_a, late_s, compute_s,
+                             flags)
         self.x_m = x
         self.xr_m = xr
         self.current_a = i

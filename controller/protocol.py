@@ -228,7 +228,7 @@ def error_reply(rid: Any, code: str, message: str) -> dict[str, Any]:
 #: channels of a tlm batch, in order: name -> dtype (little-endian)
 TLM_DTYPES: dict[str, str] = {
     "k": "<i8", "t": "<f8", "xr": "<f8", "x": "<f8", "e": "<f8", "i": "<f8",
-    "u_p1": "<f8", "u_p2": "<f8", "integral": "<f8", "late": "<f8", "compute": "<f8", "flags": "<u4",
+    "u_p1": "<f8", "u_p2": "<f8", "integral": "<f8", "i_ff": "<f8", "late": "<f8", "compute": "<f8", "flags": "<u4",
 }
 
 

@@ -18,6 +18,7 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "u_p1": ("<f8", "m/s, e' - e'_NCT (NCTF) / PD current (PDDO, A)"),
     "u_p2": ("<f8", "m/s, lambda (e'' - e''_delta) (AR-CM) / observer estimate (PDDO, A)"),
     "integral": ("<f8", "A, integral term"),
+    "i_ff": ("<f8", "A, feedforward current inside i (controller.feedforward; 0 when off)"),
     "late": ("<f8", "s, wake-up lateness"),
     "compute": ("<f8", "s, compute time of the tick"),
     "flags": ("<u4", "bit 0 active, bit 1 fault, bit 2 overrun skipped before, bits 8-15 fault code"),
@@ -35,12 +36,12 @@ class Recorder:
         a = self.arrays
         # bound references so record() does no dict lookups
         self._k, self._t, self._xr, self._x, self._e = a["k"], a["t"], a["xr"], a["x"], a["e"]
-        self._i, self._p1, self._p2, self._int = a["i"], a["u_p1"], a["u_p2"], a["integral"]
+        self._i, self._p1, self._p2, self._int, self._ff = a["i"], a["u_p1"], a["u_p2"], a["integral"], a["i_ff"]
         self._late, self._comp, self._flags = a["late"], a["compute"], a["flags"]
         self.count = 0  # ticks recorded in total (the ring index is count % capacity)
 
     def record(self, k: int, t_s: float, xr_m: float, x_m: float, i_a: float, u_p1: float, u_p2: float,
-               integral_a: float, late_s: float, compute_s: float, flags: int) -> None:
+               integral_a: float, i_ff_a: float, late_s: float, compute_s: float, flags: int) -> None:
         j = self.count % self.capacity
         self._k[j] = k
         self._t[j] = t_s
@@ -51,6 +52,7 @@ class Recorder:
         self._p1[j] = u_p1
         self._p2[j] = u_p2
         self._int[j] = integral_a
+        self._ff[j] = i_ff_a
         self._late[j] = late_s
         self._comp[j] = compute_s
         self._flags[j] = flags

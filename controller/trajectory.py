@@ -1,8 +1,15 @@
-"""Reference generators owned by the loop: xr(t) for step, smooth move, sine, buffered
-trajectory and hold. `Reference.next(t_s)` is tick-safe (no allocation): segments are
-preallocated objects and switching swaps a reference to one of them.
+"""Reference generators owned by the loop: xr(t) and its first two derivatives for
+step, smooth move, sine, buffered trajectory and hold. `Reference.next(t_s)` is
+tick-safe (no allocation): segments are preallocated objects, each writes position,
+velocity and acceleration into a preallocated `Pva`, and switching swaps a reference
+to one of them.
 
-Times are loop times in s; positions in m.
+Derivatives: analytic for move (trapezoidal velocity) and sine; a clamped cubic spline
+(C2, zero velocity at both ends) through the points of a buffered trajectory,
+precomputed when the trajectory is accepted; zero for hold and step (a step is not
+differentiated, see Law.reference_jump).
+
+Times are loop times in s; positions in m, velocities in m/s, accelerations in m/s^2.
 """
 
 from __future__ import annotations
@@ -10,15 +17,40 @@ from __future__ import annotations
 import math
 
 
+class Pva:
+    """Position [m], velocity [m/s] and acceleration [m/s^2] of the reference at one
+    instant; written in place by Segment.pva (tick-safe)."""
+
+    __slots__ = ("p_m", "v_m_per_s", "a_m_per_s2")
+
+    def __init__(self, p_m: float = 0.0) -> None:
+        self.p_m = float(p_m)
+        self.v_m_per_s = 0.0
+        self.a_m_per_s2 = 0.0
+
+
 class Segment:
-    """One piece of reference. `sample(t_s)` is tick-safe; `done(t_s)` says when it
-    ended (the reference then holds the final value)."""
+    """One piece of reference. `pva(t_s, out)` and `sample(t_s)` are tick-safe;
+    `done(t_s)` says when it ended (the reference then holds the final value)."""
 
     t0_s = 0.0
     final_m = 0.0
 
-    def sample(self, t_s: float) -> float:  # pragma: no cover - abstract
+    def pva(self, t_s: float, out: Pva) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def sample(self, t_s: float) -> float:
+        """Position only [m]."""
+        out = self._scratch
+        self.pva(t_s, out)
+        return out.p_m
+
+    @property
+    def _scratch(self) -> Pva:
+        s = self.__dict__.get("_pva_scratch")
+        if s is None:
+            s = self.__dict__["_pva_scratch"] = Pva()
+        return s
 
     def done(self, t_s: float) -> bool:
         return False
@@ -32,15 +64,17 @@ class Hold(Segment):
     def __init__(self, position_m: float) -> None:
         self.final_m = float(position_m)
 
-    def sample(self, t_s: float) -> float:
-        return self.final_m
+    def pva(self, t_s: float, out: Pva) -> None:
+        out.p_m = self.final_m
+        out.v_m_per_s = 0.0
+        out.a_m_per_s2 = 0.0
 
     def done(self, t_s: float) -> bool:
         return True
 
 
 class Step(Segment):
-    """The paper's step input: xr jumps to `target_m` at `t0_s`."""
+    """The paper's step input: xr jumps to `target_m` at `t0_s` (derivatives 0)."""
 
     def __init__(self, start_m: float, target_m: float, t0_s: float) -> None:
         self.start_m = float(start_m)
@@ -49,8 +83,10 @@ class Step(Segment):
 
         self._jumped = False
 
-    def sample(self, t_s: float) -> float:
-        return self.final_m if t_s >= self.t0_s else self.start_m
+    def pva(self, t_s: float, out: Pva) -> None:
+        out.p_m = self.final_m if t_s >= self.t0_s else self.start_m
+        out.v_m_per_s = 0.0
+        out.a_m_per_s2 = 0.0
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t0_s
@@ -63,8 +99,8 @@ class Step(Segment):
 
 
 class Sine(Segment):
-    """xr = offset + amplitude sin(2 pi f (t - t0)) for `cycles` periods (0: forever);
-    then holds the offset."""
+    """xr = offset + amplitude sin(w (t - t0)), w = 2 pi f, for `cycles` periods
+    (0: forever); then holds the offset. xr' = amplitude w cos(.), xr'' = -w^2 (xr - offset)."""
 
     def __init__(self, offset_m: float, amplitude_m: float, frequency_hz: float, t0_s: float, cycles: float = 0.0) -> None:
         self.final_m = float(offset_m)
@@ -73,10 +109,18 @@ class Sine(Segment):
         self.t0_s = float(t0_s)
         self.t_end_s = self.t0_s + cycles / frequency_hz if cycles > 0 else math.inf
 
-    def sample(self, t_s: float) -> float:
+    def pva(self, t_s: float, out: Pva) -> None:
         if t_s < self.t0_s or t_s >= self.t_end_s:
-            return self.final_m
-        return self.final_m + self.amplitude_m * math.sin(self.w_rad_per_s * (t_s - self.t0_s))
+            out.p_m = self.final_m
+            out.v_m_per_s = 0.0
+            out.a_m_per_s2 = 0.0
+            return
+        w = self.w_rad_per_s
+        ph = w * (t_s - self.t0_s)
+        s = self.amplitude_m * math.sin(ph)
+        out.p_m = self.final_m + s
+        out.v_m_per_s = self.amplitude_m * w * math.cos(ph)
+        out.a_m_per_s2 = -w * w * s
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t_end_s
@@ -84,45 +128,64 @@ class Sine(Segment):
 
 class Move(Segment):
     """Point-to-point move with a trapezoidal (or triangular) velocity profile limited
-    by v_max and a_max."""
+    by v_max and a_max: acceleration +-a_max or 0 (not jerk-limited)."""
 
     def __init__(self, start_m: float, target_m: float, v_max_m_per_s: float, a_max_m_per_s2: float, t0_s: float) -> None:
         self.start_m = float(start_m)
         self.final_m = float(target_m)
         self.t0_s = float(t0_s)
         dist = abs(self.final_m - self.start_m)
+        self.distance_m = dist
         self.sign = 1.0 if self.final_m >= self.start_m else -1.0
         self.a = float(a_max_m_per_s2)
         v = float(v_max_m_per_s)
         if dist <= v * v / self.a:  # triangular: never reaches v_max
             v = math.sqrt(dist * self.a)
-        self.v = v
+        self.v = v                   # peak speed reached [m/s]
         self.t_acc_s = v / self.a if self.a > 0 else 0.0
         self.t_flat_s = (dist - v * self.t_acc_s) / v if v > 0 else 0.0
         self.duration_s = 2.0 * self.t_acc_s + self.t_flat_s
 
-    def sample(self, t_s: float) -> float:
+    def pva(self, t_s: float, out: Pva) -> None:
         tau = t_s - self.t0_s
-        if tau <= 0.0:
-            return self.start_m
-        if tau >= self.duration_s:
-            return self.final_m
-        a, v, ta = self.a, self.v, self.t_acc_s
-        if tau < ta:
-            s = 0.5 * a * tau * tau
-        elif tau < ta + self.t_flat_s:
-            s = 0.5 * a * ta * ta + v * (tau - ta)
-        else:
+        if tau <= 0.0 or tau >= self.duration_s:
+            out.p_m = self.start_m if tau <= 0.0 else self.final_m
+            out.v_m_per_s = 0.0
+            out.a_m_per_s2 = 0.0
+            return
+        a, v, ta, sg = self.a, self.v, self.t_acc_s, self.sign
+        if tau < ta:                                  # accelerating
+            s, sv, sa = 0.5 * a * tau * tau, a * tau, a
+        elif tau < ta + self.t_flat_s:                # cruising
+            s, sv, sa = 0.5 * a * ta * ta + v * (tau - ta), v, 0.0
+        else:                                         # decelerating
             tr = self.duration_s - tau
-            s = abs(self.final_m - self.start_m) - 0.5 * a * tr * tr
-        return self.start_m + self.sign * s
+            s, sv, sa = self.distance_m - 0.5 * a * tr * tr, a * tr, -a
+        out.p_m = self.start_m + sg * s
+        out.v_m_per_s = sg * sv
+        out.a_m_per_s2 = sg * sa
 
     def done(self, t_s: float) -> bool:
         return t_s - self.t0_s >= self.duration_s
 
 
+def clamped_spline(points_m: list[float] | tuple[float, ...]) -> tuple[tuple[float, ...], ...]:
+    """Coefficients (c0, c1, c2, c3) per interval of the C2 cubic through the points at
+    unit spacing with zero slope at both ends: on interval j, with u in [0, 1),
+    p = c0 + c1 u + c2 u^2 + c3 u^3 (slopes in m per interval). Not tick-safe (numpy)."""
+    import numpy as np
+    from scipy.interpolate import CubicSpline
+
+    y = np.asarray(points_m, dtype=float)
+    sp = CubicSpline(np.arange(y.size, dtype=float), y, bc_type="clamped")
+    c = sp.c                     # c[m, j]: coefficient of (u)^(3-m)
+    return (tuple(map(float, c[3])), tuple(map(float, c[2])), tuple(map(float, c[1])), tuple(map(float, c[0])))
+
+
 class Buffered(Segment):
-    """Points played at spacing `dt_s` with linear interpolation, then hold the last."""
+    """Points played at spacing `dt_s` on a clamped cubic spline (C2: position,
+    velocity and acceleration continuous; at rest at the first and the last point),
+    then hold the last. The spline is computed here, when the trajectory is accepted."""
 
     def __init__(self, points_m: list[float], dt_s: float, t0_s: float) -> None:
         self.points = tuple(float(p) for p in points_m)
@@ -130,17 +193,23 @@ class Buffered(Segment):
         self.t0_s = float(t0_s)
         self.final_m = self.points[-1]
         self.n_last = len(self.points) - 1
+        self.c0, self.c1, self.c2, self.c3 = clamped_spline(self.points)
+        self._inv_dt = 1.0 / self.dt_s
+        self._inv_dt2 = self._inv_dt * self._inv_dt
 
-    def sample(self, t_s: float) -> float:
-        tau = (t_s - self.t0_s) / self.dt_s
-        if tau <= 0.0:
-            return self.points[0]
+    def pva(self, t_s: float, out: Pva) -> None:
+        tau = (t_s - self.t0_s) * self._inv_dt
+        if tau <= 0.0 or tau >= self.n_last:
+            out.p_m = self.points[0] if tau <= 0.0 else self.final_m
+            out.v_m_per_s = 0.0
+            out.a_m_per_s2 = 0.0
+            return
         j = int(tau)
-        if j >= self.n_last:
-            return self.final_m
-        frac = tau - j
-        p = self.points
-        return p[j] + (p[j + 1] - p[j]) * frac
+        u = tau - j
+        c1, c2, c3 = self.c1[j], self.c2[j], self.c3[j]
+        out.p_m = self.c0[j] + u * (c1 + u * (c2 + u * c3))
+        out.v_m_per_s = (c1 + u * (2.0 * c2 + 3.0 * u * c3)) * self._inv_dt
+        out.a_m_per_s2 = (2.0 * c2 + 6.0 * u * c3) * self._inv_dt2
 
     def done(self, t_s: float) -> bool:
         return (t_s - self.t0_s) >= self.n_last * self.dt_s
@@ -148,6 +217,10 @@ class Buffered(Segment):
 
 class Reference:
     """The loop's setpoint generator: the active segment, swapped between ticks.
+
+    After `next(t_s)`: `now` holds xr, xr', xr'' at t_s; `ahead` holds them at
+    t_s + `preview_s` (the feedforward's look-ahead, controller.feedforward; the same
+    object as `now` while preview_s is 0).
 
     `jump_m` is the size of a deliberate discontinuity of xr at this tick (a step
     input, or a switch to a segment that starts elsewhere), 0.0 otherwise; the loop
@@ -158,6 +231,15 @@ class Reference:
         self.last_m = float(position_m)
         self.jump_m = 0.0
         self._pending_jump = False
+        self.now = Pva(position_m)
+        self._ahead = Pva(position_m)
+        self.ahead = self.now
+        self.preview_s = 0.0
+
+    def set_preview(self, preview_s: float) -> None:
+        """Look-ahead of `ahead` [s] (not tick-safe)."""
+        self.preview_s = float(preview_s)
+        self.ahead = self._ahead if self.preview_s > 0.0 else self.now
 
     def set(self, segment: Segment) -> None:
         self.segment = segment
@@ -176,7 +258,11 @@ class Reference:
 
     def next(self, t_s: float) -> float:
         seg = self.segment
-        xr = seg.sample(t_s)
+        now = self.now
+        seg.pva(t_s, now)
+        if self.preview_s > 0.0:
+            seg.pva(t_s + self.preview_s, self._ahead)
+        xr = now.p_m
         jump = 0.0
         if self._pending_jump:
             self._pending_jump = False

@@ -5,6 +5,11 @@ no exceptions. The law owns its filters and its integrator (with anti-windup aga
 `current_limit_a`). The terms users want to see are plain attributes, updated by
 every step, for telemetry: `u_p1`, `u_p2`, `integral` (NCTF) or the PD and
 observer terms (PDDO), always under these three names (0.0 where meaningless).
+
+`ff_a` is the feedforward current of this tick (controller.feedforward), set by the
+loop before step(); the law adds it to its own output before the clamp, so that the
+anti-windup (NCTF) and the observer (PDDO) see the current actually commanded. It
+stays 0.0 with feedforward off: x + 0.0 == x, the paper's laws unchanged.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ class Law(ABC):
         self.u_p1 = 0.0
         self.u_p2 = 0.0
         self.integral = 0.0
+        self.ff_a = 0.0
 
     @abstractmethod
     def reset(self, xr_m: float, x_m: float) -> None:

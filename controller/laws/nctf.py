@@ -5,6 +5,7 @@
     u_p2 = lambda (e'' - A(e'))                     delta: A(e') = -sign(e') g(|e'|)  (CM: 0)
     u_p  = u_p1 + u_p2
     i    = Kp u_p + Ki T sum_{j<=k} u_p[j]          Gc(z) = Kp + Ki T z/(z-1)
+         (+ i_ff, the feedforward of controller.feedforward, 0 unless switched on)
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ class NctfLaw(Law):
         lam = self._lambda_s
         up2 = lam * (dde + self._delta(de)) if lam != 0.0 else 0.0   # lambda (e'' - A(e'))
         up = up1 + up2
-        kp_up = self._kp * up
+        kp_up = self._kp * up + self.ff_a        # feedforward rides with the P part (0.0 when off)
         integral = self.integral
         trial = integral + self._ki_t * up       # Ki T z/(z-1): this sample included
         i = kp_up + trial

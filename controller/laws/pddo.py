@@ -3,7 +3,7 @@ comparison controllers, section 4 and Table 2; control-law.md "PDDO").
 
     i_PD  = Kp e + Kd e'                             e' = D{e}, D(z) of eq. 3
     d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev}              lumped disturbance, in A
-    i     = clamp(i_PD - d_hat)
+    i     = clamp(i_PD - d_hat + i_ff)                i_ff: feedforward, 0 unless switched on
 Q(s) = wq^2/(s^2 + 2 zq wq s + wq^2); Q and Q*s^2 discretised by Tustin.
 """
 
@@ -85,7 +85,7 @@ class PddoLaw(Law):
         e = xr_m - x_m
         i_pd = self._kp * e + self._kd * self._d.step(e)                       # Kp e + Kd e'
         d_hat = self._m_over_kf * self._q_x.step(x_m) - self._q_i.step(self._i_prev)  # Q[(Mn/Kfn) x'' - i]
-        i = i_pd - d_hat
+        i = i_pd - d_hat + self.ff_a            # the observer is fed the whole command (i_prev)
         lim = self.current_limit_a
         if i > lim:
             i = lim
