@@ -169,8 +169,11 @@ class Client:
     def trajectory(self, points_m: list[float] | np.ndarray, dt_s: float) -> dict[str, Any]:
         return self.request("trajectory", dt=float(dt_s), points=[float(p) for p in points_m])
 
-    def controller(self, name: str) -> dict[str, Any]:
-        return self.request("controller", name=name)
+    def controller(self, name: str, feedforward: bool | None = None) -> dict[str, Any]:
+        """Switch the law; `feedforward` True/False switches the feedforward too (None: keep)."""
+        if feedforward is None:
+            return self.request("controller", name=name)
+        return self.request("controller", name=name, feedforward=bool(feedforward))
 
     # -- telemetry ----------------------------------------------------------------------------
     def open_subscription(self, topics: tuple[str, ...] = ("tlm",), rcvhwm: int = 10000) -> None:

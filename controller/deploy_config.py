@@ -38,6 +38,9 @@ class LoopSection:
     seed: int = field(default=0, metadata=rng(0, 2**31 - 1, "sim backend noise seed"))
     #: controller switch while active needs the reference at rest and |e| below this
     switch_error_m: float = field(default=1e-6, metadata=rng(0.0, 1e-3))
+    #: feedforward from the reference (controller.feedforward, beyond the paper) at start-up;
+    #: needs a [feedforward] table in the design file. Switchable by the `controller` command.
+    feedforward: bool = False
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,10 @@ class CommandLimits:
     sine_cycles_max: float = field(default=1e6, metadata=rng(1.0, 1e9))
     trajectory_points_max: int = field(default=100_000, metadata=rng(2, 10**7))
     trajectory_dt_max_s: float = field(default=1.0, metadata=rng(1e-6, 3600.0))
+    #: move / sine / trajectory: the current their acceleration, viscous and friction force
+    #: need (identified K and friction, controller.feasibility) must stay below this share of
+    #: [limits] current_clamp_a; the rest is left to the feedback
+    current_fraction: float = field(default=0.8, metadata=rng(0.01, 1.0, "share of the current clamp for the reference"))
 
 
 @dataclass(frozen=True)

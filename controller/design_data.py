@@ -75,8 +75,10 @@ def _fmt_list(xs: list[float]) -> str:
     return "[" + ", ".join(repr(float(x)) for x in xs) + "]"
 
 
-def save_design(design: NctfDesign, path: str | Path, header: str = "") -> None:
-    """Write the design as TOML (a plain writer: no extra dependency)."""
+def save_design(design: NctfDesign, path: str | Path, header: str = "", feedforward=None) -> None:
+    """Write the design as TOML (a plain writer: no extra dependency); with
+    `feedforward` (a controller.feedforward.FeedforwardDesign) also its [feedforward]
+    table."""
     lines = []
     if header:
         lines += ["# " + ln for ln in header.splitlines()]
@@ -89,5 +91,9 @@ def save_design(design: NctfDesign, path: str | Path, header: str = "") -> None:
             lines.append(f"{name} = {json.dumps(value)}")   # a JSON string is a valid TOML basic string
         else:
             lines.append(f"{name} = {value!r}")
+    if feedforward is not None:
+        from controller.feedforward import feedforward_lines
+        lines += ["", "# beyond the paper: feedforward from the reference (controller/feedforward.py)"]
+        lines += feedforward_lines(feedforward)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text("\n".join(lines) + "\n")

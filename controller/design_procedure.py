@@ -10,6 +10,10 @@ II  delta-block: the deceleration along the NCT, e''_delta = (d e'_NCT / d e) e'
     (eq. 2), approximated by a polygonal line, slope delta = beta near the origin.
 III Td = 1/(2 beta).
 IV  lambda = 1/(n beta).
+
+Beyond the paper: the feedforward's friction model (controller.feedforward) from the
+same record, `identify_friction`: the end of the coast and the spring-back after the
+stop.
 """
 
 from __future__ import annotations
@@ -235,7 +239,25 @@ def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray
         nct_e_m=nct_e, nct_de_m_per_s=nct_de, delta_de_m_per_s=d_de, delta_dde_m_per_s2=d_dde, source=source)
     info = {"identified": ident, "e_l_m": e_l, "s_m": s, "speed_m_per_s": speed, "decel_m_per_s2": decel,
             "bridged_samples": n_bridged}
+    fit = identify_friction(t_s, x_m, i_applied_a, ident)
+    info["friction"] = fit
+    info["feedforward"] = feedforward_design(ident, fit)
     return design, info
+
+
+def feedforward_design(ident: Identified, fit: FrictionFit, lead_periods: float = 1.5):
+    """The [feedforward] table: K and alpha of `identify` (the K of the NCTF gains) and
+    the friction of `identify_friction`, all from the one open-loop record."""
+    from controller.feedforward import FeedforwardDesign
+    return FeedforwardDesign(
+        gain_m_per_s2_per_a=ident.gain_m_per_s2_per_a, alpha_1_per_s=max(0.0, ident.alpha_1_per_s),
+        coulomb_m_per_s2=fit.coulomb_m_per_s2, static_m_per_s2=fit.static_m_per_s2,
+        stribeck_velocity_m_per_s=fit.stribeck_velocity_m_per_s,
+        presliding_stiffness_1_per_s2=fit.presliding_stiffness_1_per_s2,
+        presliding_damping_1_per_s=fit.presliding_damping_1_per_s, lead_periods=lead_periods,
+        source=(f"identify(): sliding part away from the switches (K, alpha, Coulomb); identify_friction(): "
+                f"record {fit.t_start_s:.4f}-{fit.t_end_s:.4f} s (coast below 4 mm/s, stop at {fit.t_stop_s:.4f} s, "
+                f"spring-back {fit.springback_m * 1e6:.2f} um), rms residual {fit.rms_residual_m * 1e9:.2f} nm"))
 
 
 def open_loop_experiment(axis, plan: PulsePlan, period_s: float, *, travel_limit_m: float = 20e-3,
@@ -264,3 +286,103 @@ def open_loop_experiment(axis, plan: PulsePlan, period_s: float, *, travel_limit
         axis.disable()
     applied = np.concatenate([np.zeros(delay_periods), cmd[:-delay_periods]]) if delay_periods else cmd
     return t, x, applied
+
+
+# -- beyond the paper: the friction model of the feedforward, from the same record ---------
+@dataclass(frozen=True)
+class FrictionFit:
+    """LuGre friction per unit mass identified from the stop of the open-loop record."""
+    coulomb_m_per_s2: float          # fc = Fc/M (from `identify`, the sliding part)
+    static_m_per_s2: float           # fs = Fs/M
+    stribeck_velocity_m_per_s: float  # vs
+    presliding_stiffness_1_per_s2: float  # k0 = sigma0/M
+    presliding_damping_1_per_s: float     # d1 = sigma1/M
+    t_start_s: float                 # the fitted part of the record: from here ...
+    t_end_s: float                   # ... to here
+    t_stop_s: float                  # where the table stopped
+    springback_m: float              # measured travel back after the stop
+    rms_residual_m: float            # fit quality
+
+
+def simulate_coast(t_s: np.ndarray, x0_m: float, v0_m_per_s: float, alpha_1_per_s: float, fc: float, fs: float,
+                   vs: float, k0: float, d1: float, substeps: int = 4) -> np.ndarray:
+    """Zero-input motion x'' = -alpha x' - (k0 z + d1 z') with the LuGre bristle
+    z' = x' - k0 |x'| z / g(x'), g = fc + (fs - fc) exp(-(x'/vs)^2), from sliding at v0 in
+    steady state; positions at the times t_s (uniform). The plant's integration scheme
+    (exact bristle step for constant v, then v; sim_backend/plant.py) in per-mass units."""
+    dt = float(t_s[1] - t_s[0])
+    h = dt / substeps
+    exp = math.exp
+    x, v = float(x0_m), float(v0_m_per_s)
+    g0 = fc + (fs - fc) * exp(-(v / vs) ** 2)
+    z = math.copysign(g0 / k0, v) if v != 0.0 else 0.0
+    out = np.empty(t_s.size)
+    for k in range(t_s.size):
+        out[k] = x
+        for _ in range(substeps):
+            if v != 0.0:
+                w2 = (v / vs) ** 2
+                g = fc + (fs - fc) * exp(-w2) if w2 < 40.0 else fc
+                zs = g / k0 if v > 0.0 else -g / k0
+                zn = zs + (z - zs) * exp(-k0 * abs(v) * h / g)
+                f = k0 * zn + d1 * (zn - z) / h
+                z = zn
+            else:
+                f = k0 * z
+            vn = v + (-alpha_1_per_s * v - f) * h
+            x += 0.5 * (v + vn) * h
+            v = vn
+    return out
+
+
+def identify_friction(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, ident: Identified, *,
+                      v_start_m_per_s: float = 4e-3, after_stop_s: float = 0.25) -> FrictionFit:
+    """The friction near zero speed, from the end of the coast of the open-loop record
+    (input off): the last part of the deceleration, from `v_start` down to the stop,
+    where friction rises from the Coulomb level towards the static level (Stribeck), and
+    the `after_stop_s` after it, where the deflected contact springs the table back and
+    rings (pre-sliding stiffness and damping; the ring's frequency is sqrt(k0)). A
+    least-squares fit of the measured position by `simulate_coast` with K, alpha and the
+    Coulomb level fc fixed by `identify` (the sliding part), free: fs, vs, k0, d1 and
+    the speed at the start of the fitted part. Raises DesignError if the record has no
+    such part (the table did not stop inside it)."""
+    from scipy.optimize import least_squares
+
+    v, _ = smooth_derivatives(t_s, x_m)
+    off = np.flatnonzero(i_applied_a != 0.0)
+    if off.size == 0:
+        raise DesignError("the open-loop record has no current pulse")
+    dt = float(t_s[1] - t_s[0])
+    sign = 1.0 if x_m[-1] >= x_m[0] else -1.0
+    xs, vs_ = sign * (x_m - x_m[0]), sign * v
+    j_off = int(off[-1]) + 1
+    j_peak = j_off + int(np.argmax(vs_[j_off:]))
+    j_stop = j_peak + int(np.argmax(xs[j_peak:]))           # the furthest point: speed 0
+    slow = np.flatnonzero(vs_[j_peak:j_stop] > v_start_m_per_s)
+    if slow.size == 0 or j_stop >= xs.size - 10:
+        raise DesignError("the open-loop record has no coast down to a stop to identify the friction near zero speed")
+    j0 = j_peak + int(slow[-1]) + 1                          # speed falls below v_start here
+    j1 = min(xs.size, j_stop + int(round(after_stop_s / dt)))
+    if j1 - j_stop < int(0.1 / dt):
+        raise DesignError("the open-loop record ends too soon after the stop to identify the pre-sliding; lengthen it")
+    tt, xx = t_s[j0:j1] - t_s[j0], xs[j0:j1]
+    fc = abs(ident.friction_m_per_s2)
+    alpha = ident.alpha_1_per_s
+    back = float(xs[j_stop] - np.median(xs[j1 - int(0.05 / dt):j1]))
+    k0_guess = 1.2 * fc / max(back, 1e-7)
+
+    def model(p: np.ndarray) -> np.ndarray:
+        fs, vs, k0, d1 = fc * (1.0 + math.exp(p[0])), math.exp(p[1]), math.exp(p[2]), math.exp(p[3])
+        return simulate_coast(tt, float(xx[0]), float(p[4]), alpha, fc, fs, vs, k0, d1)
+
+    p0 = np.array([math.log(0.2), math.log(1e-3), math.log(k0_guess), math.log(0.3 * math.sqrt(k0_guess)),
+                   float(vs_[j0])])
+    sol = least_squares(lambda p: (model(p) - xx) * 1e6, p0, x_scale=np.array([1.0, 1.0, 1.0, 1.0, 1e-3]),
+                        diff_step=1e-4, max_nfev=400)
+    p = sol.x
+    res = model(p) - xx
+    return FrictionFit(coulomb_m_per_s2=fc, static_m_per_s2=fc * (1.0 + math.exp(p[0])),
+                       stribeck_velocity_m_per_s=math.exp(p[1]), presliding_stiffness_1_per_s2=math.exp(p[2]),
+                       presliding_damping_1_per_s=math.exp(p[3]), t_start_s=float(t_s[j0]),
+                       t_end_s=float(t_s[j1 - 1]), t_stop_s=float(t_s[j_stop]), springback_m=back,
+                       rms_residual_m=float(np.sqrt(np.mean(res * res))))

@@ -94,6 +94,8 @@ class Feedforward:
     """FF-1..FF-3 on the reference; `enabled` is switched outside the tick.
 
     Telemetry: `current_a` (the last i_ff, also the recorder's i_ff channel),
+    `disturbance_a` (its viscous + friction part, which a disturbance observer must not
+    count twice: controller.laws.pddo),
     `friction_m_per_s2` (f_fr), `bristle_m` (z)."""
 
     def __init__(self, design: FeedforwardDesign, period_s: float) -> None:
@@ -114,6 +116,7 @@ class Feedforward:
         self.bristle_m = 0.0
         self.friction_m_per_s2 = 0.0
         self.current_a = 0.0
+        self.disturbance_a = 0.0
         self._p_prev_m = 0.0
 
     def reset(self, xr_m: float) -> None:
@@ -121,6 +124,7 @@ class Feedforward:
         self.bristle_m = 0.0
         self.friction_m_per_s2 = 0.0
         self.current_a = 0.0
+        self.disturbance_a = 0.0
         self._p_prev_m = float(xr_m)
 
     def current(self, ref) -> float:
@@ -142,6 +146,8 @@ class Feedforward:
         f = self._k0 * zn + self._d1_over_t * (zn - z)                                       # FF-2
         self.bristle_m = zn
         self.friction_m_per_s2 = f
-        i = (ref.a_m_per_s2 + self._alpha * v + f) * self._inv_k                             # FF-1
+        d = (self._alpha * v + f) * self._inv_k          # the viscous + friction part of FF-1
+        i = ref.a_m_per_s2 * self._inv_k + d                                                  # FF-1
+        self.disturbance_a = d
         self.current_a = i
         return i

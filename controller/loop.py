@@ -55,6 +55,7 @@ class ControlLoop:
     def set_law(self, law: Law) -> None:
         law.reset(self.reference.last_m, self.x_m)
         law.ff_a = self.law.ff_a
+        law.ff_dist_a = self.law.ff_dist_a
         self.law = law
 
     def set_feedforward(self, ff: Feedforward | None, enabled: bool) -> None:
@@ -64,7 +65,7 @@ class ControlLoop:
             if enabled:
                 raise ValueError("feedforward: no feedforward design to switch on")
             self.feedforward = None
-            self.law.ff_a = 0.0
+            self.law.ff_a = self.law.ff_dist_a = 0.0
             self.reference.set_preview(0.0)
             return
         if enabled and not ff.enabled:
@@ -73,8 +74,8 @@ class ControlLoop:
         self.feedforward = ff
         self.reference.set_preview(ff.lead_s if enabled else 0.0)
         if not enabled:
-            ff.current_a = 0.0
-            self.law.ff_a = 0.0
+            ff.current_a = ff.disturbance_a = 0.0
+            self.law.ff_a = self.law.ff_dist_a = 0.0
 
     @property
     def feedforward_on(self) -> bool:
@@ -93,6 +94,7 @@ class ControlLoop:
         ff = self.feedforward
         if ff is not None and ff.enabled:
             law.ff_a = ff.current(ref.ahead)     # i_ff from xr, xr', xr'' ahead (controller.feedforward)
+            law.ff_dist_a = ff.disturbance_a
         if axis.state == ACTIVE and axis.fault_code == FAULT_NONE:
             if ref.jump_m != 0.0:
                 law.reference_jump(ref.jump_m)   # a step input is not differentiated

@@ -32,6 +32,7 @@ LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
 F = "float"      # a finite real number (msgpack int or float, not bool)
 S = "str"
 FL = "floats"    # a list of finite reals
+B = "bool"       # true / false
 
 #: cmd -> {argument: (kind, required)}
 COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
@@ -46,7 +47,7 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "move": {"target": (F, True), "v_max": (F, True), "a_max": (F, True), "j_max": (F, False)},
     "sine": {"amplitude": (F, True), "frequency": (F, True), "cycles": (F, False), "offset": (F, False)},
     "trajectory": {"dt": (F, True), "points": (FL, True)},
-    "controller": {"name": (S, True)},
+    "controller": {"name": (S, True), "feedforward": (B, False)},
 }
 
 TOPIC_TLM = b"tlm"
@@ -150,6 +151,10 @@ def validate(obj: dict[str, Any], r: Ranges) -> Request:
         v = obj[name]
         if kind == F:
             args[name] = _finite(name, v)
+        elif kind == B:
+            if not isinstance(v, bool):
+                raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be true or false, got {type(v).__name__}")
+            args[name] = v
         elif kind == S:
             if not isinstance(v, str):
                 raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a string, got {type(v).__name__}")

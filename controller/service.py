@@ -64,6 +64,25 @@ def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
     return laws
 
 
+def build_feedforward(cfg: DeployConfig, log: Any):
+    """The feedforward of the design file's [feedforward] table (None if it has none;
+    an error if the deployment asks for it then) and the acceptance check built on the
+    same identified plant (controller.feasibility)."""
+    from controller.design_data import load_design
+    from controller.feasibility import Feasibility
+    from controller.feedforward import Feedforward, load_feedforward
+    path = cfg.resolve(cfg.loop.design)
+    ffd = load_feedforward(path) if path.exists() else None
+    if ffd is None and cfg.loop.feedforward:
+        raise HalError(f"{cfg.path} [loop] feedforward = true, but the design file {path} has no [feedforward] "
+                       "table (re-run nctf design)")
+    gain = ffd.gain_m_per_s2_per_a if ffd else (load_design(path).gain_m_per_s2_per_a if path.exists() else 6.12 / 10.5)
+    feas = Feasibility.from_design(gain, ffd, cfg.limits.current_clamp_a, cfg.commands.current_fraction)
+    ff = Feedforward(ffd, cfg.loop.period_s) if ffd is not None else None
+    log.info("feedforward", available=ff is not None, enabled=bool(cfg.loop.feedforward), check=feas.source)
+    return ff, feas
+
+
 def build_axis(cfg: DeployConfig) -> Axis:
     from hal.registry import make_axis
     if cfg.loop.backend == "sim":
@@ -97,6 +116,8 @@ class Service:
         self.recorder = Recorder(self.batch_ticks * cfg.zmq.ring_batches)
         self.loop = ControlLoop(self.axis, self.laws[cfg.loop.controller], self.reference, self.supervisor,
                                 self.recorder, self.period_s)
+        ff, self.feasibility = build_feedforward(cfg, self.log)
+        self.loop.set_feedforward(ff, bool(cfg.loop.feedforward) and ff is not None)
         lim, cl = cfg.limits, cfg.commands
         self.ranges = P.Ranges(
             soft_travel_m=lim.soft_travel_m, period_s=self.period_s, v_max_m_per_s=cl.v_max_m_per_s,
@@ -178,6 +199,7 @@ class Service:
         out = {
             "state": self.state, "axis_state": self.axis.state, "backend": self.cfg.loop.backend,
             "controller": self.law_name(), "controllers": sorted(self.laws),
+            "feedforward": self.loop.feedforward_on, "feedforward_available": self.loop.feedforward is not None,
             "x": self.loop.x_m, "xr": self.loop.xr_m, "e": self.loop.xr_m - self.loop.x_m, "i": self.loop.current_a,
             "fault": FAULT_NAMES.get(code, str(code)),
             "fault_detail": sup.fault_detail or self.axis.fault_detail,
@@ -293,6 +315,9 @@ class Service:
         elif cmd == "move":
             self._need_active(cmd)
             seg = Move(ref.last_m, a["target"], a["v_max"], a["a_max"], t_next)
+            why = self.feasibility.check_move(seg.v, seg.a)
+            if why:
+                raise P.ProtocolError(P.OUT_OF_RANGE, why)
             ref.set(seg)
             result = {"duration_s": seg.duration_s, "t0": t_next, "jerk_limited": False}
         elif cmd == "sine":
@@ -302,11 +327,17 @@ class Service:
             if abs(off) + a["amplitude"] > s:
                 raise P.ProtocolError(P.OUT_OF_RANGE, f"offset {off!r} m +- amplitude {a['amplitude']!r} m "
                                                       f"leaves the soft travel +-{s} m")
+            why = self.feasibility.check_sine(a["amplitude"], a["frequency"])
+            if why:
+                raise P.ProtocolError(P.OUT_OF_RANGE, why)
             ref.set(Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0)))
             result = {"t0": t_next, "offset": off}
         elif cmd == "trajectory":
             self._need_active(cmd)
             seg = Buffered(a["points"], a["dt"], t_next)
+            why = self.feasibility.check_spline(seg.c1, seg.c2, seg.c3, seg.dt_s)
+            if why:
+                raise P.ProtocolError(P.OUT_OF_RANGE, why)
             ref.set(seg)
             result = {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
         elif cmd == "controller":
@@ -314,14 +345,19 @@ class Service:
             if name not in self.laws:
                 raise P.ProtocolError(P.WRONG_STATE, f"controller {name!r} is not configured on this service "
                                                      f"(have {', '.join(sorted(self.laws))})")
-            if self.laws[name] is not loop.law:
+            ff_want = a.get("feedforward", loop.feedforward_on)
+            if ff_want and loop.feedforward is None:
+                raise P.ProtocolError(P.WRONG_STATE, "no feedforward on this service: the design file has no "
+                                                     "[feedforward] table (re-run nctf design)")
+            if self.laws[name] is not loop.law or ff_want != loop.feedforward_on:
                 if self.state == "active":
                     still = ref.segment.done(t_next) and abs(loop.xr_m - loop.x_m) <= self.cfg.loop.switch_error_m
                     if not still:
                         raise P.ProtocolError(P.WRONG_STATE, "controller switch needs the stage inactive or holding "
                                               f"still (reference at rest, |e| <= {self.cfg.loop.switch_error_m} m)")
                 loop.set_law(self.laws[name])
-            result = {"controller": name}
+                loop.set_feedforward(loop.feedforward, ff_want)
+            result = {"controller": name, "feedforward": loop.feedforward_on}
         self.log.info("command", cmd=cmd, id=req.id, **_loggable(a))
         self._event("command", cmd=cmd, id=req.id, **_loggable(a))
         self._check_state_change()

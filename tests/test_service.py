@@ -197,9 +197,15 @@ def test_buffered_trajectory_plays_at_loop_rate():
     t0 = rep["result"]["t0"]
     h.ticks(60)
     tr = h.trace()
-    for t_rel, want in ((0.0, 0.0), (2e-3, 5e-6), (4e-3, 10e-6), (6e-3, 20e-6), (12e-3, 30e-6), (20e-3, 30e-6)):
+    # through every point at its time (a clamped cubic spline between them), then held
+    for t_rel, want in ((0.0, 0.0), (4e-3, 10e-6), (8e-3, 30e-6), (12e-3, 30e-6), (20e-3, 30e-6)):
         j = int(np.argmin(np.abs(tr["t"] - (t0 + t_rel))))
         assert tr["xr"][j] == pytest.approx(want, abs=1e-12)
+    sel = (tr["t"] >= t0) & (tr["t"] <= t0 + 12e-3)
+    xr = tr["xr"][sel]
+    dv = np.diff(xr, 2)                                    # C2: no velocity jump anywhere (a ramp would jump)
+    assert np.max(np.abs(dv)) < 0.05 * np.max(np.abs(np.diff(xr)))
+    assert xr.max() <= 30e-6 * (1 + 0.05)                 # a cubic passes a plateau by a few %, here < 5 %
 
 
 def test_disable_zeroes_current_at_once_and_reference_holds():

@@ -32,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--offset", type=float, default=None, help="m (default: the present reference)")
     p = sub.add_parser("controller", help="switch the control law")
     p.add_argument("name", choices=["ar-cm", "cm", "pddo-a", "pddo-b"])
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--ff", dest="feedforward", action="store_true", default=None,
+                   help="switch the feedforward from the reference on (beyond the paper)")
+    g.add_argument("--no-ff", dest="feedforward", action="store_false", help="switch the feedforward off")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
             elif args.cmd == "sine":
                 res = c.sine(args.amplitude, args.frequency, cycles=args.cycles, offset_m=args.offset)
             elif args.cmd == "controller":
-                res = c.controller(args.name)
+                res = c.controller(args.name, args.feedforward)
             else:
                 res = c.request(args.cmd)
         except ServiceError as exc:

@@ -240,7 +240,13 @@ def run(args: argparse.Namespace) -> int:
                    f"{100 * rec.overrun_fraction:.2f} %), max lateness {rec.late_max_s * 1e6:.0f} us; "
                    f"applied current = command delayed {info['delay_periods']} period(s) (eq. 3); "
                    f"real-time set-up applied: {applied}")
-    save_design(design, args.out, header=header)
+    fr = info["friction"]
+    header += (f"\nfeedforward friction (beyond the paper) from the same record, {fr.t_start_s:.3f}-{fr.t_end_s:.3f} s "
+               f"(end of the coast and the spring-back after the stop): Coulomb {fr.coulomb_m_per_s2:.4f}, static "
+               f"{fr.static_m_per_s2:.4f} m/s^2, Stribeck speed {fr.stribeck_velocity_m_per_s * 1e3:.3f} mm/s, "
+               f"pre-sliding stiffness {fr.presliding_stiffness_1_per_s2:.0f} 1/s^2 and damping "
+               f"{fr.presliding_damping_1_per_s:.2f} 1/s")
+    save_design(design, args.out, header=header, feedforward=info["feedforward"])
     if getattr(args, "record", None):
         save_record(args.record, plan, record, info["backend"])
         print(f"wrote the open-loop record {args.record}")

@@ -10,6 +10,9 @@ observer terms (PDDO), always under these three names (0.0 where meaningless).
 loop before step(); the law adds it to its own output before the clamp, so that the
 anti-windup (NCTF) and the observer (PDDO) see the current actually commanded. It
 stays 0.0 with feedforward off: x + 0.0 == x, the paper's laws unchanged.
+`ff_dist_a` is the part of ff_a that compensates modelled disturbances (viscous and
+friction forces); a disturbance observer subtracts it from the current it is fed, so
+that it estimates only what the model missed instead of compensating friction twice.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class Law(ABC):
         self.u_p2 = 0.0
         self.integral = 0.0
         self.ff_a = 0.0
+        self.ff_dist_a = 0.0
 
     @abstractmethod
     def reset(self, xr_m: float, x_m: float) -> None:

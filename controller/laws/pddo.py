@@ -2,8 +2,11 @@
 comparison controllers, section 4 and Table 2; control-law.md "PDDO").
 
     i_PD  = Kp e + Kd e'                             e' = D{e}, D(z) of eq. 3
-    d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev}              lumped disturbance, in A
+    d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev - i_ffd}      lumped disturbance, in A
     i     = clamp(i_PD - d_hat + i_ff)                i_ff: feedforward, 0 unless switched on
+(i_ffd: the disturbance part of i_ff, so that d_hat estimates what the feedforward's
+model missed; with d the true disturbance and c = i_ffd, the net compensation is
+-d + (1 - Q)(c + d): exact at low frequency whatever c, and c acts at once.)
 Q(s) = wq^2/(s^2 + 2 zq wq s + wq^2); Q and Q*s^2 discretised by Tustin.
 """
 
@@ -70,12 +73,14 @@ class PddoLaw(Law):
         self._q_x = tustin_lowpass2_s2(wq, zq, period_s)     # Q s^2 on x
         self._m_over_kf = params.nominal_mass_kg / params.nominal_force_constant_n_per_a
         self._i_prev = 0.0
+        self._ffd_prev = 0.0
 
     def reset(self, xr_m: float, x_m: float) -> None:
         self._d.reset(xr_m - x_m)
         self._q_x.reset(x_m)       # at rest at x_m: Q s^2 {x} = 0
         self._q_i.reset(0.0)
         self._i_prev = 0.0
+        self._ffd_prev = 0.0
         self.u_p1 = self.u_p2 = self.integral = 0.0
 
     def reference_jump(self, delta_m: float) -> None:
@@ -84,14 +89,15 @@ class PddoLaw(Law):
     def step(self, xr_m: float, x_m: float) -> float:
         e = xr_m - x_m
         i_pd = self._kp * e + self._kd * self._d.step(e)                       # Kp e + Kd e'
-        d_hat = self._m_over_kf * self._q_x.step(x_m) - self._q_i.step(self._i_prev)  # Q[(Mn/Kfn) x'' - i]
-        i = i_pd - d_hat + self.ff_a            # the observer is fed the whole command (i_prev)
+        d_hat = self._m_over_kf * self._q_x.step(x_m) - self._q_i.step(self._i_prev - self._ffd_prev)  # Q[(Mn/Kfn) x'' - i]
+        i = i_pd - d_hat + self.ff_a            # i_ff: 0.0 unless the feedforward is on
         lim = self.current_limit_a
         if i > lim:
             i = lim
         elif i < -lim:
             i = -lim
         self._i_prev = i
+        self._ffd_prev = self.ff_dist_a
         self.u_p1 = i_pd
         self.u_p2 = d_hat
         return i
