@@ -203,8 +203,10 @@ def test_buffered_trajectory_plays_at_loop_rate():
         assert tr["xr"][j] == pytest.approx(want, abs=1e-12)
     sel = (tr["t"] >= t0) & (tr["t"] <= t0 + 12e-3)
     xr = tr["xr"][sel]
-    dv = np.diff(xr, 2)                                    # C2: no velocity jump anywhere (a ramp would jump)
-    assert np.max(np.abs(dv)) < 0.05 * np.max(np.abs(np.diff(xr)))
+    # C2: no velocity kink at the points; linear interpolation's largest kink is at 10 um
+    t_ticks = tr["t"][sel] - t0
+    lin = np.interp(t_ticks, [0.0, 4e-3, 8e-3, 12e-3], pts)
+    assert np.max(np.abs(np.diff(xr, 2))) < 0.5 * np.max(np.abs(np.diff(lin, 2)))
     assert xr.max() <= 30e-6 * (1 + 0.05)                 # a cubic passes a plateau by a few %, here < 5 %
 
 
