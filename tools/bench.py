@@ -4,6 +4,7 @@
     sim      closed-loop simulation speed [simulated s per wall s] and cost per tick
     loop     the service loop's timing against an empty loop (tools/bench_loop.py)
     drivers  the hw drivers' cost per tick over the emulator (tools/bench_drivers.py)
+    tracking moves and the paper's sines with and without feedforward (tools/bench_tracking.py)
 
 Medians over repeats measured in one run; the machine is shared and noisy.
 """
@@ -17,7 +18,7 @@ import statistics
 import sys
 import time
 
-WHAT = ("laws", "sim", "loop", "drivers")
+WHAT = ("laws", "sim", "loop", "drivers", "tracking")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -102,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nplant: one advance(400 us) with {StageParams().substeps} sub-steps: {res['plant_sliding_us']:.2f} us sliding, "
               f"{res['plant_presliding_us']:.2f} us pre-sliding")
         return 0
-    module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers"}[args.what])
+    module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers",
+                                     "tracking": "tools.bench_tracking"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.rest)) or 0)
