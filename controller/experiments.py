@@ -73,13 +73,15 @@ class RunSpec:
 
 
 def run_closed_loop(spec: RunSpec, stage: StageParams, design: NctfDesign, pddo: dict,
-                    period_s: float = 400e-6, settle_s: float = 0.0) -> dict[str, np.ndarray]:
+                    period_s: float = 400e-6, settle_s: float = 0.0,
+                    feedforward: FeedforwardDesign | None = None) -> dict[str, np.ndarray]:
     """One closed-loop run of the paper's experiments (`spec`: condition, input, law,
     rep = noise seed 1000 + rep). Returns the trace from the instant the input starts."""
     if spec.n:
         design = design.with_n(spec.n)
     return simulate(spec.controller, stage.with_condition(spec.condition), design, pddo,
-                    INPUTS[spec.input], seed=1000 + spec.rep, period_s=period_s, settle_s=settle_s)
+                    INPUTS[spec.input], seed=1000 + spec.rep, period_s=period_s, settle_s=settle_s,
+                    feedforward=feedforward)
 
 
 def simulate(controller: str, params: StageParams, design: NctfDesign, pddo: dict, inp: Input,

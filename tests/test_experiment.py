@@ -37,13 +37,16 @@ def out(tmp_path_factory):
 
 def test_files_written(out):
     doc = json.loads((out / "results.json").read_text())
-    # 2 conditions x 2 inputs x 4 controllers x 2 reps + lambda 1 input x 2 n x 2 reps
-    assert len(doc["runs"]) == 2 * 2 * 4 * 2 + 2 * 2
+    # 2 conditions x 2 inputs x 6 controllers (the paper's 4, AR-CM+FF, PDDO-B+FF) x 2 reps
+    # + lambda 1 input x 2 n x 2 reps
+    assert len(doc["runs"]) == 2 * 2 * 6 * 2 + 2 * 2
     for r in doc["runs"]:
         assert (out / r["trace"]).exists()
     assert (out / "report.md").exists()
     res = doc["results"]
-    assert set(res["positioning"]["mass_x2"]["step_1mm"]) == {"ar-cm", "cm", "pddo-a", "pddo-b"}
+    assert set(res["positioning"]["mass_x2"]["step_1mm"]) == {"ar-cm", "cm", "pddo-a", "pddo-b", "ar-cm+ff",
+                                                              "pddo-b+ff"}
+    assert doc["meta"]["feedforward"]["gain_m_per_s2_per_a"] == pytest.approx(0.5827, rel=1e-3)
     assert len(res["positioning"]["default"]["step_1mm"]["ar-cm"]["ts_s"]) == 2
     assert set(res["lambda"]["default"]["step_0p1mm"]) == {"ar-cm_n1", "ar-cm_n3"}
     assert doc["meta"]["stage"]["mass_kg"] == 10.5 and doc["units"]["accuracy_m"] == "m"
@@ -80,3 +83,23 @@ def test_unknown_config_key_names_file_and_key(tmp_path):
     experiment.add_arguments(p)
     with pytest.raises(ConfigError, match=r"bad.toml.*'repetitions'"):
         experiment.run(p.parse_args(["--out", str(tmp_path / "o"), "--config", str(cfg)]))
+
+
+def test_feedforward_off_leaves_the_papers_numbers_unchanged(out):
+    """The paper's four controllers give exactly the committed docs/results numbers
+    (made before and after the feedforward existed: the laws add ff_a = 0.0), and a
+    step's feedforward is exactly zero, so AR-CM+FF positions like AR-CM."""
+    from pathlib import Path
+    committed = {r["run_id"]: r["metrics"] for r in json.loads(
+        (Path(__file__).resolve().parents[1] / "docs" / "results" / "results.json").read_text())["runs"]}
+    doc = json.loads((out / "results.json").read_text())
+    checked = 0
+    for r in doc["runs"]:
+        if r["controller"] in ("ar-cm", "cm", "pddo-a", "pddo-b") and r["run_id"] in committed:
+            assert r["metrics"] == committed[r["run_id"]], r["run_id"]
+            checked += 1
+    assert checked >= 16
+    res = doc["results"]["positioning"]["default"]["step_1mm"]
+    assert res["ar-cm+ff"] == res["ar-cm"] and res["pddo-b+ff"] == res["pddo-b"]
+    trk = doc["results"]["tracking"]["default"]["sine_50um_1hz"]
+    assert max(trk["ar-cm+ff"]["e_rms_m"]) < 0.5 * min(trk["ar-cm"]["e_rms_m"])

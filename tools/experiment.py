@@ -25,7 +25,11 @@ from hal import config as cfg
 from sim_backend.params import CONDITIONS, StageParams
 
 DEFAULT_DESIGN = "config/design/sim-default.toml"
-CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")
+#: the paper's four controllers, then two beyond the paper (feedforward from the reference,
+#: controller.feedforward); the report marks those
+PAPER_CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")
+FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
+CONTROLLERS = PAPER_CONTROLLERS + FF_CONTROLLERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,12 +44,12 @@ class ExperimentConfig:
     lambda_n: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3])
 
 
-def all_specs(ec: ExperimentConfig) -> list[RunSpec]:
+def all_specs(ec: ExperimentConfig, controllers: tuple[str, ...] = CONTROLLERS) -> list[RunSpec]:
     specs = []
     for cond in ec.conditions:
         for exp, inputs in (("positioning", ec.positioning_inputs), ("tracking", ec.tracking_inputs)):
             for inp in inputs:
-                for ctrl in CONTROLLERS:
+                for ctrl in controllers:
                     for rep in range(ec.reps):
                         specs.append(RunSpec(exp, cond, inp, ctrl, rep))
     for inp in ec.lambda_inputs:
@@ -59,15 +63,17 @@ def all_specs(ec: ExperimentConfig) -> list[RunSpec]:
 _W: dict = {}
 
 
-def _init_worker(stage: StageParams, design: NctfDesign, pddo: dict, period_s: float, traces_dir: str) -> None:
-    _W.update(stage=stage, design=design, pddo=pddo, period_s=period_s, traces_dir=traces_dir)
+def _init_worker(stage: StageParams, design: NctfDesign, pddo: dict, period_s: float, traces_dir: str,
+                 feedforward=None) -> None:
+    _W.update(stage=stage, design=design, pddo=pddo, period_s=period_s, traces_dir=traces_dir, ff=feedforward)
 
 
 def _do_run(spec: RunSpec) -> dict:
-    trace = run_closed_loop(spec, _W["stage"], _W["design"], _W["pddo"], _W["period_s"])
+    trace = run_closed_loop(spec, _W["stage"], _W["design"], _W["pddo"], _W["period_s"], feedforward=_W["ff"])
     metrics = run_metrics(spec, trace, _W["stage"].initial_position_m)
     path = Path(_W["traces_dir"]) / f"{spec.run_id}.npz"
-    np.savez_compressed(path, **{k: trace[k] for k in ("t", "xr", "x", "e", "i", "u_p1", "u_p2", "integral", "flags")})
+    np.savez_compressed(path, **{k: trace[k] for k in ("t", "xr", "x", "e", "i", "u_p1", "u_p2", "integral", "i_ff",
+                                                       "flags")})
     return {**dataclasses.asdict(spec), "run_id": spec.run_id, "trace": f"traces/{path.name}", "metrics": metrics}
 
 
@@ -119,21 +125,28 @@ def run(args: argparse.Namespace) -> int:
             return 2
     stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
     stage = dataclasses.replace(stage, sensor_noise_m=ec.sensor_noise_m)
+    ffd = None
     if Path(args.design).exists():
         design = load_design(args.design)
         design_src = args.design
+        from controller.feedforward import load_feedforward
+        ffd = load_feedforward(args.design)
     else:
         print(f"nctf experiment: {args.design} not found; using the analytic paper design", file=sys.stderr)
         design, design_src = paper_design(), "paper_design()"
+    controllers = CONTROLLERS if ffd is not None else PAPER_CONTROLLERS
+    if ffd is None:
+        print("nctf experiment: the design has no [feedforward] table; only the paper's four controllers",
+              file=sys.stderr)
     pddo = load_pddo_all(args.controllers_config)
     out = Path(args.out)
     traces = out / "traces"
     traces.mkdir(parents=True, exist_ok=True)
-    specs = all_specs(ec)
+    specs = all_specs(ec, controllers)
     runs: list[dict] = []
     t0 = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), initializer=_init_worker,
-                             initargs=(stage, design, pddo, ec.period_s, str(traces))) as pool:
+                             initargs=(stage, design, pddo, ec.period_s, str(traces), ffd)) as pool:
         futures = [pool.submit(_do_run, s) for s in specs]
         shown = 0.0
         for n_done, fut in enumerate(as_completed(futures), 1):
@@ -157,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
             "conditions": CONDITIONS,
             "inputs": {k: dataclasses.asdict(v) for k, v in INPUTS.items()},
             "design": dataclasses.asdict(design),
+            "feedforward": dataclasses.asdict(ffd) if ffd is not None else None,
+            "controllers": list(controllers),
             "pddo": {k: dataclasses.asdict(v) for k, v in pddo.items()},
             "wall_s": wall,
             "simulated_s": sim_s,

@@ -334,12 +334,35 @@ def section_experiments(results: dict, paper: dict | None, results_dir: Path, fi
             _fig(lines, f"Tracking error, {xr._tag(cond, inp)} (Figs. 7/8)",
                  _copy_figure(results_dir / "figures" / f"tracking-{cond}-{inp}.png", figdir,
                               f"results-tracking-{cond}-{inp}.png"))
+    lines += section_moves(REPO / "docs" / "benchmarks" / "tracking.json")
     lines += ["## The paper's claims, checked", "",
               "On our means over the reps. A claim over several conditions or inputs is **partly** when it holds "
               "in some of them only.", ""]
     for cid, text, verdict, why in xr.evaluate_claims(results, record_s):
         lines.append(f"- **{cid}** {text}: **{verdict}**. {why}")
     return lines + [""]
+
+
+def section_moves(path: Path) -> list[str]:
+    """Beyond the paper: `nctf bench tracking`'s moves and sines with and without the
+    feedforward, from the committed figures (docs/benchmarks/tracking.json)."""
+    if not path.is_file():
+        return []
+    from tools import bench_tracking as bt
+    doc = json.loads(path.read_text())
+    res = doc["results"]
+    laws = tuple(c for c in bt.LAWS if c in res["default"][next(iter(bt.MOVES))])
+    return ["## Moves and sines with feedforward (beyond the paper)", "",
+            f"`{doc.get('command', 'nctf bench tracking')}` ({doc.get('reps')} noise seeds, 1 nm noise, the committed "
+            "design): each law without and with the feedforward from the reference (`controller/feedforward.py`: "
+            "eq. 1 along xr, xr', xr'' with the K and alpha of the design and the LuGre friction identified from the "
+            "same open-loop record), in the same run. The paper has no moves and no feedforward; its AR-CM "
+            "figures at the default condition are 1.26 / 0.225 um (1 mm / 0.5 Hz) and 1.13 / 0.341 um "
+            "(50 um / 1 Hz), max / e_rms.", ""] + bt.table(res, laws) + ["",
+            "Which part of the robustness is whose: the feedforward knows only the nominal plant, so under mass x2 "
+            "and friction x4 what it does not predict is left to the feedback law; the steps (feedforward 0) show "
+            "the NCTF law's own robustness unchanged, the moves and sines show the feedforward removing the "
+            "nominal part of the inertia and friction (docs/benchmarks.md).", ""]
 
 
 def _ratio_range(results, paper, exp, cond, inputs, ctrls, metric, pkey, scale=1.0) -> tuple[float, float] | None:
@@ -397,6 +420,11 @@ def position_differences(results: dict, paper: dict | None, agr: list[dict]) -> 
              "structural modes (`docs/emulated-stage.md`, \"Left out\"), so everything settles better.",
              "- **Accuracy** (residual |e| over the last 0.2 s): 3-5 nm for the NCTF laws; the paper claims about "
              "10 nm but prints no numbers.", ""]
+    if xr.mean(results, "positioning", "default", "step_1mm", "ar-cm+ff", "os_pct") is not None:
+        lines += ["- **AR-CM+FF, PDDO-B+FF** (the * columns) (beyond the paper, no paper values): for a step the reference's "
+                  "velocity and acceleration are zero, so the feedforward is exactly zero and these columns equal "
+                  "AR-CM's and PDDO-B's. Moves, where it matters, are in `docs/benchmarks.md` (`nctf bench tracking`).",
+                  ""]
     return lines
 
 
@@ -421,6 +449,16 @@ def tracking_differences(results: dict, paper: dict | None) -> list[str]:
               "loop falls into without friction damping (section \"The linear analysis against the nonlinear "
               "simulation\": 49 rad/s); while the table slides, the pre-sliding damping that stops it in "
               "positioning is absent.", ""]
+    if xr.mean(results, "tracking", "default", "sine_1mm_0p5hz", "ar-cm+ff", "e_rms_m") is not None:
+        m = lambda c, i, k: xr._m(results, "tracking", c, i, k, "e_rms_m") * 1e6  # noqa: E731
+        lines += ["- **AR-CM+FF** (the * rows) (beyond the paper: the feedforward of the reference with the friction "
+                  "identified from the design's open-loop record): e_rms "
+                  + ", ".join(f"{xr.COND_LABEL[c]} {m(c, 'sine_1mm_0p5hz', 'ar-cm+ff'):.3g} um (AR-CM "
+                              f"{m(c, 'sine_1mm_0p5hz', 'ar-cm'):.3g})" for c in xr.CONDITIONS)
+                  + " at 1 mm / 0.5 Hz. At the default condition it is below the paper's own AR-CM figures; the "
+                    "friction model is the emulated stage's own model structure (LuGre), fitted, so on the real "
+                    "stage the gain will be smaller. Under friction x4 most of the error stays: the feedforward "
+                    "knows the nominal friction only, the rest is the NCTF law's.", ""]
     return lines
 
 

@@ -15,9 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
-CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")
-LABEL = {"ar-cm": "AR-CM", "cm": "CM", "pddo-a": "PDDO-A", "pddo-b": "PDDO-B"}
-COLOR = {"ar-cm": "C3", "cm": "C0", "pddo-a": "C2", "pddo-b": "C1"}
+CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")          # the paper's four (the claims are about these)
+#: beyond the paper: the same laws with the feedforward from the reference (controller.feedforward)
+FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
+ALL_CONTROLLERS = CONTROLLERS + FF_CONTROLLERS
+LABEL = {"ar-cm": "AR-CM", "cm": "CM", "pddo-a": "PDDO-A", "pddo-b": "PDDO-B",
+         "ar-cm+ff": "AR-CM+FF*", "pddo-b+ff": "PDDO-B+FF*"}
+COLOR = {"ar-cm": "C3", "cm": "C0", "pddo-a": "C2", "pddo-b": "C1", "ar-cm+ff": "C4", "pddo-b+ff": "C5"}
+#: the note every table and figure with the * controllers carries
+BEYOND = ("* beyond the paper: the law with the feedforward from the reference and the friction identified "
+          "from the design's open-loop record (controller/feedforward.py); the paper has no such controller")
 CONDITIONS = ("default", "mass_x2", "friction_x4")
 COND_LABEL = {"default": "default", "mass_x2": "mass x2", "friction_x4": "friction x4"}
 STEPS = ("step_1mm", "step_5mm")
@@ -270,7 +277,7 @@ def positioning_tables(results: dict, paper: dict | None, faulted: dict | None =
     pos = results.get("positioning", {})
     for cond in _ordered(pos, CONDITIONS):
         for inp in _ordered(pos[cond], STEPS):
-            ctrls = _ordered(pos[cond][inp], CONTROLLERS)
+            ctrls = _ordered(pos[cond][inp], ALL_CONTROLLERS)
             n_reps = len(_values(results, "positioning", cond, inp, ctrls[0], "ts_s") or [])
             lines.append(f"**Positioning, {COND_LABEL.get(cond, cond)}, {INPUT_LABEL.get(inp, inp)}** "
                          f"(ours (paper); n = {n_reps} reps"
@@ -286,7 +293,13 @@ def positioning_tables(results: dict, paper: dict | None, faulted: dict | None =
                                         _paper(paper, "positioning", cond, inp, c, pkey and pkey + sfx)))
                     rows.append(row)
             lines += _md_table(["index", "", *[LABEL.get(c, c) for c in ctrls]], rows)
+    if any(c in FF_CONTROLLERS for c in _controllers(results)):
+        lines += [BEYOND + ".", ""]
     return lines
+
+
+def _controllers(results: dict) -> set[str]:
+    return {c for exp in results.values() for cond in exp.values() for inp in cond.values() for c in inp}
 
 
 def tracking_tables(results: dict, paper: dict | None, faulted: dict | None = None) -> list[str]:
@@ -297,13 +310,15 @@ def tracking_tables(results: dict, paper: dict | None, faulted: dict | None = No
         lines += [f"**Tracking, {COND_LABEL.get(cond, cond)}** (averages over the reps, um{notes})", ""]
         rows = []
         for inp in _ordered(trk[cond], SINES):
-            for j, c in enumerate(_ordered(trk[cond][inp], CONTROLLERS)):
+            for j, c in enumerate(_ordered(trk[cond][inp], ALL_CONTROLLERS)):
                 row = [INPUT_LABEL.get(inp, inp) if j == 0 else "", LABEL.get(c, c)]
                 for metric, pkey in (("max_err_m", "max_err"), ("e_rms_m", "e_rms")):
                     v = mean(results, "tracking", cond, inp, c, metric)
                     row += [fmt(None if v is None else v * 1e6), fmt(_paper(paper, "tracking", cond, inp, c, pkey))]
                 rows.append(row)
         lines += _md_table(["input", "controller", "max abs(xr-x) ours", "paper", "e_rms ours", "paper"], rows)
+    if any(c in FF_CONTROLLERS for c in _controllers(results)):
+        lines += [BEYOND + ".", ""]
     return lines
 
 
@@ -343,7 +358,7 @@ def _axes(nrows: int, ncols: int, title: str, size=(11.0, 4.0)):
 def _plot(ax, curves, xlabel: str, ylabel: str, title: str = "", ylim=None, xlim=None, band=None) -> None:
     """curves: [(label, x, y, color)]; band: +-value drawn dashed."""
     for label, x, y, color in curves:
-        ax.plot(x, y, lw=0.9, label=label, color=color)
+        ax.plot(x, y, lw=0.9, label=label, color=color, ls="--" if label.endswith("*") else "-")
     if band is not None:
         ax.axhspan(-band, band, color="0.85", zorder=0)
     ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
@@ -395,7 +410,7 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
     figs: list[tuple[str, str]] = []
     # Figs. 5/6: step responses, with the +-100 nm zoom around the target
     for cond, inp in _present(results, "positioning", CONDITIONS, STEPS):
-        trs = [(c, traces[k]) for c in CONTROLLERS if (k := ("positioning", cond, inp, c)) in traces]
+        trs = [(c, traces[k]) for c in ALL_CONTROLLERS if (k := ("positioning", cond, inp, c)) in traces]
         if not trs:
             continue
         fig, (a0, a1) = _axes(1, 2, f"Step responses, {_tag(cond, inp)} ({_reps(trs)})")
@@ -406,10 +421,12 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         _plot(a1, [(LABEL[c], tr["t"], (tr["x"] - tr["xr"]) * 1e9, COLOR[c]) for c, tr in trs], "t, s",
               "x - xr, nm", "zoom: +-100 nm band", ylim=(-5 * BAND_M * 1e9, 5 * BAND_M * 1e9),
               xlim=(max(0.0, t_lo - 0.05), float(trs[0][1]["t"][-1])), band=BAND_M * 1e9)
-        figs.append((f"Step responses, {_tag(cond, inp)}", _save(fig, figdir / f"step-{cond}-{inp}.png")))
+        star = " (* beyond the paper: with feedforward)" if any(c in FF_CONTROLLERS for c, _ in trs) else ""
+        figs.append((f"Step responses, {_tag(cond, inp)}{star}", _save(fig, figdir / f"step-{cond}-{inp}.png")))
     # Figs. 7/8: tracking errors
     for cond, inp in _present(results, "tracking", CONDITIONS, SINES):
-        trs = [(c, traces[("tracking", cond, inp, c)]) for c in CONTROLLERS if ("tracking", cond, inp, c) in traces]
+        trs = [(c, traces[("tracking", cond, inp, c)]) for c in ALL_CONTROLLERS
+               if ("tracking", cond, inp, c) in traces]
         if not trs:
             continue
         fig, (a0,) = _axes(1, 1, f"Tracking error, {_tag(cond, inp)} ({_reps(trs)})", size=(8.0, 3.5))
@@ -417,7 +434,8 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         _plot(a0, [(LABEL[c], tr["t"], tr["e"] * 1e6, COLOR[c]) for c, tr in trs], "t, s", "e = xr - x, um",
               ylim=_window_ylim([tr["t"] for _, tr in trs], [tr["e"] * 1e6 for _, tr in trs], p1, np.inf))
         a0.axvspan(0.0, p1, color="0.92", zorder=0, label="first period (not in the indexes)")
-        figs.append((f"Tracking error, {_tag(cond, inp)}", _save(fig, figdir / f"tracking-{cond}-{inp}.png")))
+        star = " (* beyond the paper: with feedforward)" if any(c in FF_CONTROLLERS for c, _ in trs) else ""
+        figs.append((f"Tracking error, {_tag(cond, inp)}{star}", _save(fig, figdir / f"tracking-{cond}-{inp}.png")))
     # Figs. 4a/4b: phase plane e vs e' with the NCT e' = -h(e), default condition
     design = meta.get("design") or {}
     td_s = float(design.get("td_s", 1.0 / (2 * float(design.get("beta_1_per_s", 110.0)))))
