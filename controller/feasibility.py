@@ -5,7 +5,10 @@ procedure identified, not only from the fixed [commands] ranges.
 A reference with speed v and acceleration a needs, by eq. 1 with the identified
 friction (controller.feedforward, FF-1/FF-2 at their largest),
 
-    i_need(v, a) = (|a| + alpha |v| + f_max + d1 |v|) / K,   f_max = max(fs, fc)
+    i_need(v, a) = (|a| + alpha |v| + f_max) / K,   f_max = max(fs, fc)
+
+(the bristle damping d1 dz/dt of FF-2 is left out: it acts only while the contact
+builds up after a reversal, at low speed, and is 0 in steady sliding)
 
 and is accepted when i_need <= fraction * [limits] current_clamp_a at every instant:
 the rest of the current (20 % by default, [commands] current_fraction) is left to the
@@ -49,13 +52,13 @@ class Feasibility:
 
     def current_needed_a(self, v_m_per_s, a_m_per_s2):
         """i_need(v, a) [A] (floats or arrays)."""
-        return (np.abs(a_m_per_s2) + (self.alpha_1_per_s + self.damping_1_per_s) * np.abs(v_m_per_s)
+        return (np.abs(a_m_per_s2) + self.alpha_1_per_s * np.abs(v_m_per_s)
                 + self.friction_m_per_s2) / self.gain_m_per_s2_per_a
 
     def max_accel_m_per_s2(self, v_m_per_s: float) -> float:
         """The largest |a| accepted at speed v."""
         return (self.current_budget_a * self.gain_m_per_s2_per_a - self.friction_m_per_s2
-                - (self.alpha_1_per_s + self.damping_1_per_s) * abs(v_m_per_s))
+                - self.alpha_1_per_s * abs(v_m_per_s))
 
     def refusal(self, what: str, v_m_per_s: float, a_m_per_s2: float) -> str | None:
         """None if (v, a) fits, else the out_of_range message naming the limit."""

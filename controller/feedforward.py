@@ -64,12 +64,6 @@ class FeedforwardDesign:
         """fs / k0 = Fs / sigma0: travel over which friction builds up after a reversal."""
         return self.static_m_per_s2 / self.presliding_stiffness_1_per_s2
 
-    def peak_current_a(self, v_m_per_s: float, a_m_per_s2: float) -> float:
-        """The largest |i_ff| a motion with |xr'| <= v and |xr''| <= a can ask for
-        (the friction term at most fs + d1 v, the damping of a bristle at full rate)."""
-        fr = max(self.static_m_per_s2, self.coulomb_m_per_s2) + self.presliding_damping_1_per_s * abs(v_m_per_s)
-        return (abs(a_m_per_s2) + self.alpha_1_per_s * abs(v_m_per_s) + fr) / self.gain_m_per_s2_per_a
-
 
 def load_feedforward(path: str | Path) -> FeedforwardDesign | None:
     """The [feedforward] table of a design file, strictly; None if the file has none

@@ -57,9 +57,11 @@ def test_move_profile_limits():
 
 
 def test_buffered_interpolates_then_holds():
+    """Through the points on a clamped cubic spline (at rest at both ends), then held;
+    the derivatives are tested in tests/test_feedforward.py."""
     b = Buffered([0.0, 1e-6, 3e-6], 1e-3, 0.0)
-    assert b.sample(0.5e-3) == pytest.approx(0.5e-6)
-    assert b.sample(1.5e-3) == pytest.approx(2e-6)
+    assert b.sample(1e-3) == pytest.approx(1e-6, abs=1e-18)
+    assert 0.0 < b.sample(0.5e-3) < 0.5e-6 < b.sample(1.5e-3) - 1e-6      # starts from rest: below the chord
     assert b.sample(10.0) == 3e-6 and b.done(2e-3)
 
 
