@@ -1,6 +1,7 @@
 """The main job (`nctf demo`): start `nctf serve --config config/sim.toml` as a
 subprocess (the service on the in-process emulated stage), and as a client: enable,
-run the paper's 1 mm step and a 1 mm / 0.5 Hz sine, record the telemetry, print the
+run the paper's 1 mm step, a 2 mm / 10 mm/s / 0.5 m/s^2 move (with the deployment's
+feedforward setting, [loop] feedforward) and a 1 mm / 0.5 Hz sine, record the telemetry, print the
 section-4 metrics of both (controller.metrics) and the loop timing figures, write the
 traces (.npz) and plots (.png), and stop the service cleanly (SIGTERM, exit 0, final
 state disabled with zero current)."""
@@ -94,6 +95,18 @@ def run(args: argparse.Namespace) -> int:
             save(out / "step.npz", tr, gaps, 0, 400e-6, kind="step", t_step=t_step, target=target)
             plot(out / "step.npz", title="1 mm step, AR-CM (nctf serve, sim backend)")
             results["step"] = {**sm, "gaps": gaps, "timing": _timing(tr)}
+            # -- 2 mm move, 10 mm/s, 0.5 m/s^2 (issue 14), the deployment's feedforward setting ---
+            c.move_to(x0, 5e-3, 0.05)
+            _collect(c, 1.0)
+            rep = c.move_to(x0 + 2e-3, 10e-3, 0.5)
+            tr, gaps = _collect(c, 1.2)
+            mm = step_metrics(tr["t"], tr["xr"], tr["x"], rep["t0"], x0, x0 + 2e-3)
+            after = tr["t"] >= rep["t0"]
+            ff_on = bool(c.status()["feedforward"])
+            save(out / "move.npz", tr, gaps, 0, 400e-6, kind="step", t_step=rep["t0"], target=x0 + 2e-3)
+            plot(out / "move.npz", title=f"2 mm move, 10 mm/s, AR-CM {'+ feedforward' if ff_on else ''} (nctf serve)")
+            results["move"] = {**mm, "max_err_m": float(np.max(np.abs(tr["e"][after]))), "feedforward": ff_on,
+                               "gaps": gaps, "timing": _timing(tr)}
             # -- 1 mm / 0.5 Hz sine (the tracking experiment) --------------------------------
             c.move_to(x0, 5e-3, 0.05)
             _collect(c, 1.0)
@@ -113,12 +126,15 @@ def run(args: argparse.Namespace) -> int:
         code = proc.wait(30)
     final = [json.loads(ln) for ln in log.read_text().splitlines() if '"final_state"' in ln]
     fin = final[-1] if final else {}
-    s, q = results["step"], results["sine"]
+    s, q, mv = results["step"], results["sine"], results["move"]
     print("\n1 mm step:   tr = {:.1f} ms, os = {:.2f} %, ts(100 nm) = {:.1f} ms, accuracy = {:.1f} nm, lost batches {}"
           .format(s["tr_s"] * 1e3, s["os_pct"], s["ts_s"] * 1e3, s["accuracy_m"] * 1e9, s["gaps"]))
-    print("1 mm sine:   max |e| = {:.2f} um, e_rms = {:.2f} um (0.5 Hz, periods 2-3), lost batches {}"
+    print("2 mm move:   max |e| = {:.2f} um, os = {:.3f} %, ts(100 nm) = {:.1f} ms (10 mm/s, 0.5 m/s^2; feedforward {}), "
+          "lost batches {}".format(mv["max_err_m"] * 1e6, mv["os_pct"], mv["ts_s"] * 1e3,
+                                   "on" if mv["feedforward"] else "off", mv["gaps"]))
+    print("1 mm sine:   max |e| = {:.3f} um, e_rms = {:.3f} um (0.5 Hz, periods 2-3), lost batches {}"
           .format(q["max_err_m"] * 1e6, q["e_rms_m"] * 1e6, q["gaps"]))
-    for name in ("step", "sine"):
+    for name in ("step", "move", "sine"):
         t = results[name]["timing"]
         print(f"loop timing ({name} record): lateness median {t['late_median_us']:.2f} us, p99 {t['late_p99_us']:.1f} us, "
               f"max {t['late_max_us']:.0f} us; compute median {t['compute_median_us']:.1f} us, "
@@ -128,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
           f"{st['batches_sent']}, dropped {st['batches_dropped']}, rt {st['rt']}")
     print(f"stopped with SIGTERM: exit {code}; final state: axis {fin.get('axis_state')}, "
           f"commanded {fin.get('commanded_current_a')} A, coil {fin.get('applied_current_a')} A")
-    print(f"traces and plots: {out}/step.npz, step.png, sine.npz, sine.png")
+    print(f"traces and plots: {out}/step.npz, step.png, move.npz, move.png, sine.npz, sine.png")
     (out / "demo.json").write_text(json.dumps({**results, "exit_code": code, "final_state": fin}, indent=2))
     ok = code == 0 and fin.get("applied_current_a") == 0.0 and fin.get("axis_state") in ("inactive", "fault")
     return 0 if ok else 1
