@@ -30,6 +30,7 @@ import zmq
 
 from controller import channel as C
 from controller import protocol as P
+from controller.trajectory import spline_coefficients
 
 EXIT_CORE_LOST = 3
 TOPICS = (P.TOPIC_TLM, P.TOPIC_EVT, P.TOPIC_STA)
@@ -70,8 +71,9 @@ class TokenBucket:
 
 class FrontEnd:
     def __init__(self, cfg: Any, runtime_dir: str, log: Any, log_stream: Any = None) -> None:
-        from controller.service import ranges_of
+        from controller.service import build_feedforward, ranges_of
         self.cfg = cfg
+        _, self.feasibility = build_feedforward(cfg, log)
         self.z = cfg.zmq
         self.log = log
         self.log_stream = log_stream
@@ -173,8 +175,18 @@ class FrontEnd:
                                                         f"at most [zmq] pending_max = {self.z.pending_max}"))
             return
         args = dict(req.args)
-        if "points" in args:
-            args["points"] = args["points"].astype("<f8", copy=False).tobytes()   # packed for the core
+        if req.cmd == "trajectory":
+            # the costly part of a trajectory is done here, not in the core: the spline
+            # (controller.trajectory) and the check that the amplifier can follow it
+            pts = args["points"]
+            coeffs = spline_coefficients(pts)
+            why = self.feasibility.check_spline(coeffs[1], coeffs[2], coeffs[3], args["dt"])
+            if why:
+                self.counters["refused"] += 1
+                self._reply(env, P.error_reply(rid, P.OUT_OF_RANGE, why))
+                return
+            args["points"] = pts.astype("<f8", copy=False).tobytes()
+            args["spline"] = coeffs.tobytes()
         fid = next(self._fids).to_bytes(8, "little")
         if not self.core.send_request(fid, {"cmd": req.cmd, "id": req.id, "args": args}):
             self.counters["busy"] += 1

@@ -33,6 +33,7 @@ LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
 F = "float"      # a finite real number (msgpack int or float, not bool)
 S = "str"
 FL = "floats"    # finite reals: a list, or bytes of packed little-endian float64 (vectorised checks)
+B = "bool"       # true / false
 
 #: cmd -> {argument: (kind, required)}
 COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
@@ -47,7 +48,7 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "move": {"target": (F, True), "v_max": (F, True), "a_max": (F, True)},
     "sine": {"amplitude": (F, True), "frequency": (F, True), "cycles": (F, False), "offset": (F, False)},
     "trajectory": {"dt": (F, True), "points": (FL, True)},
-    "controller": {"name": (S, True)},
+    "controller": {"name": (S, True), "feedforward": (B, False)},
 }
 
 TOPIC_TLM = b"tlm"
@@ -182,6 +183,10 @@ def validate(obj: dict[str, Any], r: Ranges) -> Request:
         v = obj[name]
         if kind == F:
             args[name] = _finite(name, v)
+        elif kind == B:
+            if not isinstance(v, bool):
+                raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be true or false, got {type(v).__name__}")
+            args[name] = v
         elif kind == S:
             if not isinstance(v, str):
                 raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a string, got {type(v).__name__}")
@@ -254,7 +259,7 @@ def error_reply(rid: Any, code: str, message: str) -> dict[str, Any]:
 #: channels of a tlm batch, in order: name -> dtype (little-endian)
 TLM_DTYPES: dict[str, str] = {
     "k": "<i8", "t": "<f8", "xr": "<f8", "x": "<f8", "e": "<f8", "i": "<f8",
-    "u_p1": "<f8", "u_p2": "<f8", "integral": "<f8", "late": "<f8", "compute": "<f8", "flags": "<u4",
+    "u_p1": "<f8", "u_p2": "<f8", "integral": "<f8", "i_ff": "<f8", "late": "<f8", "compute": "<f8", "flags": "<u4",
 }
 
 

@@ -2,8 +2,11 @@
 comparison controllers, section 4 and Table 2; control-law.md "PDDO").
 
     i_PD  = Kp e + Kd e'                             e' = D{e}, D(z) of eq. 3
-    d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev}              lumped disturbance, in A
-    i     = clamp(i_PD - d_hat)
+    d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev - i_ffd}      lumped disturbance, in A
+    i     = clamp(i_PD - d_hat + i_ff)                i_ff: feedforward, 0 unless switched on
+(i_ffd: the disturbance part of i_ff, so that d_hat estimates what the feedforward's
+model missed; with d the true disturbance and c = i_ffd, the net compensation is
+-d + (1 - Q)(c + d): exact at low frequency whatever c, and c acts at once.)
 Q(s) = wq^2/(s^2 + 2 zq wq s + wq^2); Q and Q*s^2 discretised by Tustin.
 """
 
@@ -70,20 +73,23 @@ class PddoLaw(Law):
         self._q_x = tustin_lowpass2_s2(wq, zq, period_s)     # Q s^2 on x
         self._m_over_kf = params.nominal_mass_kg / params.nominal_force_constant_n_per_a
         self._i_prev = 0.0
+        self._ffd_prev = 0.0
 
     def reset(self, xr_m: float, x_m: float) -> None:
         self._d.reset(xr_m - x_m)
         self._q_x.reset(x_m)       # at rest at x_m: Q s^2 {x} = 0
         self._q_i.reset(0.0)
         self._i_prev = 0.0
+        self._ffd_prev = 0.0
         self.u_p1 = self.u_p2 = self.integral = 0.0
 
     def seed_current(self, current_a: float, xr_m: float, x_m: float) -> None:
-        # at rest d_hat = -Q{i_prev} = -u0 in steady state, i = Kp e - d_hat: the u0
-        # that gives current_a
-        u0 = current_a - self._kp * (xr_m - x_m)
+        # at rest d_hat = -Q{i_prev - ffd_prev} = -u0 in steady state, i = Kp e - d_hat + i_ff:
+        # the u0 that gives current_a
+        u0 = current_a - self._kp * (xr_m - x_m) - self.ff_a
         self._q_i.reset(u0)
-        self._i_prev = u0
+        self._ffd_prev = self.ff_dist_a
+        self._i_prev = u0 + self.ff_dist_a
 
     def hold_output(self, current_a: float) -> None:
         self._i_prev = current_a
@@ -94,14 +100,15 @@ class PddoLaw(Law):
     def step(self, xr_m: float, x_m: float) -> float:
         e = xr_m - x_m
         i_pd = self._kp * e + self._kd * self._d.step(e)                       # Kp e + Kd e'
-        d_hat = self._m_over_kf * self._q_x.step(x_m) - self._q_i.step(self._i_prev)  # Q[(Mn/Kfn) x'' - i]
-        i = i_pd - d_hat
+        d_hat = self._m_over_kf * self._q_x.step(x_m) - self._q_i.step(self._i_prev - self._ffd_prev)  # Q[(Mn/Kfn) x'' - i]
+        i = i_pd - d_hat + self.ff_a            # i_ff: 0.0 unless the feedforward is on
         lim = self.current_limit_a
         if i > lim:
             i = lim
         elif i < -lim:
             i = -lim
         self._i_prev = i
+        self._ffd_prev = self.ff_dist_a
         self.u_p1 = i_pd
         self.u_p2 = d_hat
         return i
