@@ -35,6 +35,8 @@ class ControlLoop:
         self.current_a = 0.0 # last current written
         self.k = -1          # last tick index run
         self.error: BaseException | None = None   # the exception an internal fault came from
+        #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
+        self._skip = getattr(axis, "skip", None)
         #: optional feedforward from the reference (beyond the paper); on when .enabled
         self.feedforward: Feedforward | None = None
         if feedforward is not None:
@@ -103,6 +105,8 @@ class ControlLoop:
         xr = self.xr_m
         i = 0.0
         try:
+            if skipped > 0 and self._skip is not None:
+                self._skip(skipped)              # a simulated stage lives through the missed periods too
             try:
                 x = axis.read()
             except OSError as exc:               # the transport is gone (broken pipe, closed port)

@@ -68,6 +68,15 @@ class SimAxis(Axis):
         self._last_good_m = x
         return x
 
+    def skip(self, periods: int) -> None:
+        """`periods` periods passed without a tick (an overrun of the loop): the stage
+        moves on under the last command, as a real stage does while its drive holds the
+        current. The loop calls this before read(). Tick-safe."""
+        stage = self.stage
+        stage.set_current(self._pending_a)
+        for _ in range(periods):
+            stage.advance(self.period_s)
+
     def write(self, current_a: float) -> None:
         """Store the coil current command [A] (0.0 unless active). Tick-safe."""
         if self.state == ACTIVE:

@@ -1,0 +1,221 @@
+"""Issue 11, the core's side, on the virtual clock: a stall is a fault and an overrun is
+not (the law is advanced over the real elapsed time), a lost device transport or a
+non-finite reading is a fault with zero current and never an exception out of the
+tick, accepted motion is executable, and a controller switch is bumpless."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.recorder import FLAG_FAULT
+from controller.rt import VirtualClock
+from hal.interfaces import ACTIVE
+
+try:
+    from tests.service_fixtures import Harness
+except ImportError:  # pragma: no cover - run from inside tests/
+    from service_fixtures import Harness
+
+T = 400e-6
+
+
+def ok(rep):
+    assert rep["ok"], rep
+    return rep["result"]
+
+
+def err(rep, code):
+    assert not rep["ok"] and rep["error"]["code"] == code, rep
+    return rep["error"]["message"]
+
+
+# -- a stall is a fault, an overrun is not ------------------------------------------------------------
+def test_a_single_wake_up_later_than_max_stall_is_a_stall_fault_with_zero_current():
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"max_stall_s": 10e-3, "overrun_fault_count": 1000})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    ok(h.cmd("move", target=0.2e-3, v_max=5e-3, a_max=0.1))
+    clock.add_lateness(clock._waits + 50, 12e-3)          # one wake-up 12 ms late (> 10 ms)
+    h.ticks(100)
+    st = ok(h.cmd("status"))
+    assert st["state"] == "fault" and st["fault"] == "stall" and st["stalls"] == 1
+    assert "12.0 ms" in st["fault_detail"]
+    tr = h.trace()
+    j = int(np.flatnonzero(tr["flags"] & FLAG_FAULT)[0])
+    assert tr["i"][j] == 0.0 and np.all(tr["i"][j:] == 0.0)   # zero current in the tick after the stall
+    assert h.svc.axis.stage.applied_current_a == 0.0
+
+
+def test_a_shorter_late_wake_up_is_an_overrun_only():
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"max_stall_s": 10e-3, "overrun_fault_count": 1000})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    clock.add_lateness(clock._waits + 50, 8e-3)           # 8 ms: 20 periods skipped, no fault
+    h.ticks(100)
+    st = ok(h.cmd("status"))
+    assert st["state"] == "active" and st["stalls"] == 0 and st["overruns"] == 1 and st["skipped_ticks"] == 20
+
+
+def run_move_with_overrun(lateness_s: float, catch_up: bool = True) -> dict:
+    """AR-CM during a move; one overrun of `lateness_s` in the middle of the ramp."""
+    clock = VirtualClock()
+    h = Harness(clock=clock, loop={"feedforward": False}, rt={"overrun_fault_count": 1000})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    ok(h.cmd("move", target=1e-3, v_max=5e-3, a_max=0.1))
+    if not catch_up:
+        h.svc.loop.law.catch_up = lambda *a: None
+    if lateness_s:
+        clock.add_lateness(clock._waits + 500, lateness_s)
+    h.ticks(1500)
+    return h.trace()
+
+
+def test_after_an_overrun_the_law_is_advanced_over_the_real_elapsed_time():
+    """10 periods missed mid-move: with the catch-up the current right after the gap is
+    what an uninterrupted run commands at that tick (no derivative kick: e' sees one
+    period of change; the integral covers the 11 periods); without it, the derivative
+    of 11 periods of error change taken over one period kicks the current."""
+    ref = run_move_with_overrun(0.0)
+    fix = run_move_with_overrun(10.5 * T)
+    raw = run_move_with_overrun(10.5 * T, catch_up=False)
+    k = fix["k"]
+    j = int(np.flatnonzero(np.diff(k) > 1)[0]) + 1           # first tick after the gap
+    kj = int(k[j])
+    i_ref = float(ref["i"][ref["k"] == kj][0])
+    err_fix = abs(float(fix["i"][j]) - i_ref)
+    err_raw = abs(float(raw["i"][raw["k"] == kj][0]) - i_ref)
+    assert int(k[j] - k[j - 1]) == 11
+    assert err_raw > 5 * err_fix, (err_fix, err_raw, i_ref)
+    assert err_fix < 0.05 * max(abs(i_ref), 0.05)
+    # and the integral is the uninterrupted run's, not short by 10 periods of Ki T u_p
+    int_ref = float(ref["integral"][ref["k"] == kj][0])
+    assert abs(float(fix["integral"][j]) - int_ref) < 0.02 * max(abs(int_ref), 1e-3)
+
+
+# -- faults, not crashes --------------------------------------------------------------------------------
+class FlakyTransport:
+    """Wraps the sim axis: write() raises BrokenPipeError while `broken` (the device
+    process went away), read() raises while `read_broken`, or returns `reading`."""
+
+    def __init__(self, axis):
+        self.axis = axis
+        self.broken = False
+        self.read_broken = False
+        self.reading = None
+
+    def install(self):
+        ax = self.axis
+        read, write = ax.read, ax.write
+
+        def r():
+            if self.read_broken:
+                raise ConnectionResetError("emulator gone")
+            x = read()
+            return x if self.reading is None else self.reading
+
+        def w(i):
+            if self.broken:
+                raise BrokenPipeError(32, "Broken pipe")
+            write(i)
+
+        ax.read, ax.write = r, w
+        return self
+
+
+def test_a_lost_amplifier_transport_is_an_actuator_fault_and_reset_works_when_it_is_back():
+    h = Harness()
+    fl = FlakyTransport(h.svc.axis).install()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    ok(h.cmd("sine", amplitude=0.2e-3, frequency=1.0))
+    h.ticks(200)
+    fl.broken = True
+    h.ticks(50)                                         # never raises out of the tick
+    st = ok(h.cmd("status"))
+    assert st["state"] == "fault" and st["fault"] == "actuator" and "Broken pipe" in st["fault_detail"]
+    assert h.svc.axis.stage.applied_current_a == 0.0 and h.svc.loop.current_a == 0.0
+    assert st["ticks_run"] == 260                       # the loop kept its period
+    fl.broken = False
+    ok(h.cmd("reset"))
+    ok(h.cmd("enable"))
+    h.ticks(50)
+    assert ok(h.cmd("status"))["state"] == "active"
+
+
+def test_a_lost_interferometer_transport_is_a_sensor_fault():
+    h = Harness()
+    fl = FlakyTransport(h.svc.axis).install()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    fl.read_broken = True
+    h.ticks(20)
+    st = ok(h.cmd("status"))
+    assert st["fault"] == "sensor" and "emulator gone" in st["fault_detail"]
+    assert h.svc.axis.stage.applied_current_a == 0.0
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 3.0])
+def test_a_non_finite_or_absurd_reading_is_a_sensor_fault_in_the_same_tick(bad):
+    h = Harness()
+    fl = FlakyTransport(h.svc.axis).install()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(10)
+    fl.reading = bad
+    h.ticks(1)
+    tr = h.trace()
+    assert tr["flags"][-1] & FLAG_FAULT and tr["i"][-1] == 0.0
+    assert np.isfinite(tr["x"][-1])                     # the last good position is kept, not the NaN
+    st = ok(h.cmd("status"))
+    assert st["fault"] == "sensor" and "non-finite" in st["fault_detail"]
+
+
+# -- accepted means executable -------------------------------------------------------------------------
+def test_a_sine_or_trajectory_that_starts_beyond_the_following_error_limit_is_refused():
+    h = Harness(limits={"following_error_m": 5e-3})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    msg = err(h.cmd("sine", amplitude=1e-3, frequency=0.5, offset=15e-3), "out_of_range")
+    assert "15.000 mm" in msg and "following-error" in msg
+    msg = err(h.cmd("trajectory", dt=1e-3, points=[15e-3, 15.001e-3, 15.002e-3]), "out_of_range")
+    assert "first trajectory point" in msg and "15.000 mm" in msg
+    h.ticks(50)
+    st = ok(h.cmd("status"))
+    assert st["state"] == "active" and abs(st["xr"]) < 1e-9       # nothing was started
+    ok(h.cmd("sine", amplitude=1e-3, frequency=0.5, offset=1e-3))  # within the limit: accepted
+
+
+def test_move_has_no_j_max_any_more():
+    h = Harness()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    msg = err(h.cmd("move", target=1e-3, v_max=5e-3, a_max=0.1, j_max=100.0), "bad_argument")
+    assert "'j_max'" in msg
+
+
+# -- bumpless controller switch -------------------------------------------------------------------------
+@pytest.mark.parametrize("to", ["pddo-b", "cm", "pddo-a"])
+def test_switching_the_law_while_holding_against_a_force_keeps_the_current(to):
+    """0.5 N pushes on the stage; AR-CM holds it (its integrator carries ~the force/Kf).
+    A switch seeds the new law from the present current: the current does not step and
+    the stage does not move."""
+    h = Harness(stage={"disturbance_force_n": 0.5}, loop={"feedforward": False})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(int(2.0 / T))                               # settle against the force
+    st = ok(h.cmd("status"))
+    i0, x0 = st["i"], st["x"]
+    assert abs(i0) > 0.05                                # it really holds a force
+    ok(h.cmd("controller", name=to))
+    h.ticks(int(0.5 / T))
+    tr = h.trace()
+    n = int(0.5 / T)
+    i_after, x_after = tr["i"][-n:], tr["x"][-n:]
+    assert abs(i_after[0] - i0) < 0.01 * abs(i0), (i_after[0], i0)      # no step at the switch
+    assert np.max(np.abs(i_after - i0)) < 0.05 * abs(i0)
+    assert np.max(np.abs(x_after - x0)) < 50e-9, np.max(np.abs(x_after - x0))
+    assert h.svc.axis.state == ACTIVE
