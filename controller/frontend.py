@@ -88,6 +88,8 @@ class FrontEnd:
         cmd.bind(z.command)
         pub = self.ctx.socket(zmq.XPUB)
         pub.setsockopt(zmq.SNDHWM, z.telemetry_hwm)      # per subscriber; beyond it only that one loses
+        pub.setsockopt(zmq.SNDBUF, 256 * 1024)           # kernel buffer per subscriber: bounded, so a
+                                                         # stalled one starts losing in ~3 s, not ~30 s
         pub.setsockopt(zmq.XPUB_MANUAL, 1)
         pub.setsockopt(zmq.LINGER, 500)
         pub.setsockopt(zmq.MAXMSGSIZE, 1024)             # a subscription is short

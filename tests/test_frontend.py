@@ -1,0 +1,158 @@
+"""Issue 11, the front-end's side, as processes (`nctf serve` on the sim backend, the
+overrun fault off as in the other subprocess tests): a client that floods gets `busy`
+and everyone is answered; a subscriber that does not read loses only its own messages;
+a subscription flood is ignored; the front-end can die and come back while the core
+holds the stage. No timing assertions; generous timeouts."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import time
+
+import msgpack
+import numpy as np
+import zmq
+
+try:
+    from tests.test_service_subprocess import Server, request
+except ImportError:  # pragma: no cover
+    from test_service_subprocess import Server, request
+
+from controller import protocol as P
+from controller.client import Client
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def wait_for(pred, timeout_s, what):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_flooding_client_gets_busy_and_every_request_is_answered(tmp_path):
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    try:
+        s = ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(srv.command)
+        n = 600                                          # far beyond the burst of 50 at 200/s
+        for j in range(n):
+            s.send(msgpack.packb({"cmd": "ping", "id": j}))
+        replies = []
+        while len(replies) < n and s.poll(10000):
+            replies.append(msgpack.unpackb(s.recv()))
+        assert len(replies) == n                         # all answered: ok or busy
+        codes = [r["error"]["code"] for r in replies if not r["ok"]]
+        assert codes and set(codes) == {P.BUSY}
+        assert sum(r["ok"] for r in replies) >= 50
+        # another client is not affected by the first one's limit
+        with Client(srv.command, srv.telemetry, timeout_s=10) as c:
+            st = c.status()
+            assert st["state"] == "inactive" and st["frontend"]["busy"] == len(codes)
+    finally:
+        ctx.destroy(0)
+        srv.stop()
+
+
+def test_a_subscriber_that_does_not_read_loses_only_its_own_messages(tmp_path):
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    try:
+        stuck = ctx.socket(zmq.SUB)                      # never reads; tiny buffers fill at once
+        stuck.setsockopt(zmq.RCVHWM, 1)
+        stuck.setsockopt(zmq.RCVBUF, 4096)
+        stuck.setsockopt(zmq.SUBSCRIBE, b"")
+        stuck.connect(srv.telemetry)
+        good = Client(srv.command, srv.telemetry, timeout_s=10, ctx=ctx)
+        assert good.wait_subscribed()
+        good.enable()
+        good.sine(0.2e-3, 1.0)
+        batches = []
+        for b in good.subscribe(("tlm",), timeout_s=5):
+            batches.append(b)
+            if len(batches) >= 800:                      # 8 s of telemetry
+                break
+        assert len(batches) == 800
+        assert sum(b.gap for b in batches[1:]) == 0      # the healthy subscriber lost nothing
+        seqs = []
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and stuck.poll(200):   # the stuck one reads at last: it sees its gap
+            topic, payload = stuck.recv_multipart()
+            if topic == b"tlm":
+                seqs.append(P.decode_tlm(payload)["seq"])
+        assert len(seqs) > 1 and np.any(np.diff(seqs) > 1), seqs[:20]
+        good.close()
+    finally:
+        ctx.destroy(0)
+        srv.stop()
+
+
+def test_a_subscription_flood_is_ignored(tmp_path):
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    try:
+        x = ctx.socket(zmq.XSUB)
+        x.connect(srv.telemetry)
+        for j in range(20_000):
+            x.send(b"\x01" + f"junk-{j}".encode())
+        with Client(srv.command, srv.telemetry, timeout_s=10, ctx=ctx) as c:
+            # ZeroMQ's own pipe limit drops part of the flood; what arrives is read and ignored
+            wait_for(lambda: c.status()["frontend"]["subscriptions_ignored"] > 1000, 20, "the flood to arrive")
+            seen = -1
+            while (now := c.status()["frontend"]["subscriptions_ignored"]) != seen:
+                seen = now
+                time.sleep(0.5)
+            st = c.status()
+            assert st["state"] == "inactive" and st["frontend"]["subscriptions"] == 0   # none applied
+            assert c.wait_subscribed()                   # a real subscription still works
+            assert c.status()["frontend"]["subscriptions"] == 1
+    finally:
+        ctx.destroy(0)
+        srv.stop()
+
+
+def test_the_front_end_dies_the_core_holds_a_new_front_end_takes_over(tmp_path):
+    cmd_ep, tlm_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    srv = Server(tmp_path, "--command", cmd_ep, "--telemetry", tlm_ep)
+    try:
+        with Client(cmd_ep, tlm_ep, timeout_s=10) as c:
+            c.enable()
+            c.move_to(0.1e-3, 5e-3, 0.1)
+            wait_for(lambda: c.status()["trajectory_done"], 10, "the move to end")
+            st0 = c.status()
+            fe_pid = st0["frontend"]["pid"]
+        os.kill(fe_pid, signal.SIGKILL)
+        # the launcher starts a new front-end on the same endpoints; the core held the stage
+        ev = wait_for(lambda: len([e for e in srv.events() if e.get("event") == "frontend_started"]) >= 2, 30,
+                      "a new front-end")
+        assert ev
+        with Client(cmd_ep, tlm_ep, timeout_s=10) as c:
+            st1 = wait_for(lambda: _status_or_none(c), 30, "the new front-end to answer")
+            assert st1["frontend"]["pid"] != fe_pid
+            assert st1["state"] == "active" and st1["fault"] == "none"
+            assert abs(st1["x"] - st0["x"]) < 100e-9 and st1["xr"] == st0["xr"]
+            assert st1["ticks_run"] > st0["ticks_run"]
+            c.move_to(0.0, 5e-3, 0.1)                    # and it takes commands again
+    finally:
+        assert srv.stop() == 0
+
+
+def _status_or_none(c):
+    try:
+        return c.status()
+    except Exception:  # noqa: BLE001 - not yet answering
+        return None
