@@ -1,6 +1,8 @@
-"""Framing of the VCM amplifier, a CiA 402 drive in cyclic current mode (devices.md):
-CANopen ids, NMT, RPDO1/TPDO1, EMCY, heartbeat and the statusword masks. No transport.
-The RPDO1 carries the current command i of eq. 1 (force Kf i) in uA.
+"""Framing of the VCM amplifier, a CiA 402 drive in cyclic synchronous torque (or vendor
+current) mode (docs/devices.md): CANopen ids (CiA 301 pre-defined connection set), NMT,
+SYNC, PDO mapping entries, EMCY and its classification, heartbeat, the statusword masks
+(CiA 402 6.5) and the worst-case bus time of a frame. No transport. The RPDO1 carries the
+current command i of eq. 1 (force Kf i).
 
 All multi-byte fields are little-endian (CANopen).
 """
@@ -11,9 +13,12 @@ import struct
 
 # -- COB ids (11 bit) ---------------------------------------------------------------
 NMT_ID = 0x000
+SYNC_ID = 0x080                 # CiA 301 7.2.5: default COB-ID SYNC (object 0x1005)
 EMCY_BASE = 0x080
 TPDO1_BASE = 0x180
 RPDO1_BASE = 0x200
+SDO_TX_BASE = 0x580             # server -> client
+SDO_RX_BASE = 0x600             # client -> server
 HEARTBEAT_BASE = 0x700
 
 # -- NMT commands [cmd, node] --------------------------------------------------------
@@ -63,14 +68,34 @@ EMCY_NO_ERROR = 0x0000          # "error reset": sent when a fault is cleared
 EMCY_OVER_CURRENT = 0x2310
 EMCY_OVER_VOLTAGE = 0x3210
 EMCY_OVER_TEMPERATURE = 0x4310
+EMCY_CAN_OVERRUN = 0x8110
+EMCY_ERROR_PASSIVE = 0x8120
+EMCY_HEARTBEAT = 0x8130         # life guard / heartbeat consumer error
+EMCY_BUS_OFF_RECOVERED = 0x8140
+EMCY_PDO_LENGTH = 0x8210        # PDO not processed due to length error
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220
 EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_NAMES = {
     EMCY_NO_ERROR: "no error",
     EMCY_OVER_CURRENT: "over-current",
     EMCY_OVER_VOLTAGE: "over-voltage",
     EMCY_OVER_TEMPERATURE: "over-temperature",
+    EMCY_CAN_OVERRUN: "CAN overrun (objects lost)",
+    EMCY_ERROR_PASSIVE: "CAN in error passive mode",
+    EMCY_HEARTBEAT: "life guard / heartbeat error",
+    EMCY_BUS_OFF_RECOVERED: "recovered from bus off",
+    EMCY_PDO_LENGTH: "PDO not processed due to length error",
+    EMCY_PDO_LENGTH_EXCEEDED: "PDO length exceeded",
     EMCY_RPDO_TIMEOUT: "RPDO timeout",
 }
+#: EMCY codes that are warnings: the drive keeps working and says so (CiA 301 7.2.7.1).
+#: Every other code != 0 is a fault of the axis. docs/devices.md has the table; a
+#: deployment adds vendor warnings with [hw.amplifier] emcy_warnings.
+EMCY_WARNINGS = frozenset((EMCY_CAN_OVERRUN, EMCY_ERROR_PASSIVE))
+
+
+def emcy_is_warning(code: int, extra: frozenset[int] = frozenset()) -> bool:
+    return code in EMCY_WARNINGS or code in extra
 # error register bits (object 0x1001)
 ERR_REG_GENERIC = 0x01
 ERR_REG_CURRENT = 0x02
@@ -78,16 +103,88 @@ ERR_REG_VOLTAGE = 0x04
 ERR_REG_TEMPERATURE = 0x08
 ERR_REG_COMMUNICATION = 0x10
 
-RPDO1_STRUCT = struct.Struct("<Hi")        # controlword u16, target current int32 uA
-TPDO1_STRUCT = struct.Struct("<Hih")       # statusword u16, actual current int32 uA, coil voltage int16 10 mV
-EMCY_STRUCT = struct.Struct("<HB5s")       # error code u16, error register u8, vendor 5 bytes
-RPDO1_LEN = RPDO1_STRUCT.size              # 6
-TPDO1_LEN = TPDO1_STRUCT.size              # 8
-EMCY_LEN = EMCY_STRUCT.size                # 8
+# -- statusword bits (CiA 402 6.5.2) ---------------------------------------------------------
+SW_BIT_WARNING = 0x0080
+SW_BIT_REMOTE = 0x0200          # the drive takes its controlword from the bus
 
-UA_PER_A = 1_000_000.0
-V_PER_LSB = 0.01
-INT32_MAX = (1 << 31) - 1
+# -- standard objects (CiA 301 / CiA 402) ------------------------------------------------------
+OD_DEVICE_TYPE = 0x1000
+OD_ERROR_REGISTER = 0x1001
+OD_COB_ID_SYNC = 0x1005
+OD_CYCLE_PERIOD = 0x1006        # u32 us
+OD_DEVICE_NAME = 0x1008
+OD_HB_CONSUMER = 0x1016         # array of u32: node id << 16 | time ms
+OD_HB_PRODUCER = 0x1017         # u16 ms
+OD_IDENTITY = 0x1018            # 1 vendor, 2 product, 3 revision, 4 serial
+OD_RPDO1_COMM = 0x1400          # 1 COB-ID, 2 transmission type, 5 event timer ms
+OD_RPDO1_MAP = 0x1600
+OD_TPDO1_COMM = 0x1800
+OD_TPDO1_MAP = 0x1A00
+OD_ABORT_CONNECTION = 0x6007    # int16: 0 none, 1 fault, 2 disable voltage, 3 quick stop
+OD_ERROR_CODE = 0x603F
+OD_CONTROLWORD = 0x6040
+OD_STATUSWORD = 0x6041
+OD_QUICK_STOP_OPTION = 0x605A
+OD_MODES = 0x6060
+OD_MODES_DISPLAY = 0x6061
+OD_TARGET_TORQUE = 0x6071       # int16, per mille of rated torque
+OD_MAX_TORQUE = 0x6072          # u16, per mille of rated torque
+OD_MAX_CURRENT = 0x6073         # u16, per mille of rated current
+OD_RATED_CURRENT = 0x6075       # u32, mA
+OD_RATED_TORQUE = 0x6076        # u32, mNm (mN for a linear motor)
+OD_TORQUE_ACTUAL = 0x6077       # int16, per mille of rated torque
+OD_CURRENT_ACTUAL = 0x6078      # int16, per mille of rated current
+OD_SUPPORTED_MODES = 0x6502
+MODE_CST = 10                   # cyclic synchronous torque
+MODE_PROFILE_TORQUE = 4
+PDO_COB_INVALID = 1 << 31       # COB-ID bit 31: PDO does not exist / not valid
+PDO_NO_RTR = 1 << 30
+TT_SYNC_EVERY = 1               # transmission type 1: on every SYNC
+TT_ASYNC = 255
+
+#: (bits, signed) of the standard objects the driver may map (CiA 402 tables)
+STANDARD_TYPES = {
+    OD_CONTROLWORD: (16, False), OD_STATUSWORD: (16, False), OD_TARGET_TORQUE: (16, True),
+    OD_TORQUE_ACTUAL: (16, True), OD_CURRENT_ACTUAL: (16, True), OD_MODES: (8, True),
+    OD_MODES_DISPLAY: (8, True), OD_ERROR_CODE: (16, False), OD_ERROR_REGISTER: (8, False),
+}
+#: objects whose unit is per mille of the rated current (0x6071 and 0x6077 via the
+#: rated torque, which corresponds to the rated current)
+PER_MILLE_OF_RATED = frozenset((OD_TARGET_TORQUE, OD_TORQUE_ACTUAL, OD_CURRENT_ACTUAL))
+
+
+def map_entry(index: int, subindex: int, bits: int) -> int:
+    """PDO mapping entry (CiA 301 7.4.8.1): index << 16 | subindex << 8 | length in bits."""
+    return (index << 16) | (subindex << 8) | bits
+
+
+def split_map_entry(entry: int) -> tuple[int, int, int]:
+    return entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+
+
+def int_format(bits: int, signed: bool) -> str:
+    """struct code of a little-endian integer of 8/16/32/64 bits."""
+    code = {8: "b", 16: "h", 32: "i", 64: "q"}[bits]
+    return code if signed else code.upper()
+
+
+def frame_bits_worst(data_bytes: int) -> int:
+    """Bits of a CAN 2.0A data frame with the worst-case bit stuffing (Tindell/Davis):
+    47 fixed bits + 8 n data bits + floor((34 + 8 n - 1) / 4) stuff bits."""
+    return 47 + 8 * data_bytes + (34 + 8 * data_bytes - 1) // 4
+
+
+def statusword_text(sw: int) -> str:
+    extra = []
+    if sw & SW_BIT_REMOTE:
+        extra.append("remote")
+    if sw & SW_BIT_WARNING:
+        extra.append("warning")
+    return f"0x{sw:04X} ({sw_state_name(sw)}{', ' + ', '.join(extra) if extra else ''})"
+
+
+EMCY_STRUCT = struct.Struct("<HB5s")       # error code u16, error register u8, vendor 5 bytes
+EMCY_LEN = EMCY_STRUCT.size                # 8
 
 
 def sw_is(sw: int, state: tuple[int, int]) -> bool:
@@ -110,36 +207,8 @@ def sw_state_name(sw: int) -> str:
     return f"unknown (0x{sw:04X})"
 
 
-def current_to_ua(current_a: float) -> int:
-    """A -> int32 uA, rounded to nearest and saturated to int32."""
-    ua = int(round(current_a * UA_PER_A))
-    if ua > INT32_MAX:
-        return INT32_MAX
-    if ua < -INT32_MAX:
-        return -INT32_MAX
-    return ua
-
-
 def nmt(command: int, node_id: int) -> bytes:
     return bytes((command, node_id))
-
-
-def pack_rpdo1_into(buf: bytearray, controlword: int, current_ua: int) -> None:
-    RPDO1_STRUCT.pack_into(buf, 0, controlword, current_ua)
-
-
-def pack_tpdo1(statusword: int, current_ua: int, voltage_10mv: int) -> bytes:
-    return TPDO1_STRUCT.pack(statusword & 0xFFFF, current_ua, max(-32768, min(32767, voltage_10mv)))
-
-
-def unpack_tpdo1(data) -> tuple[int, int, int]:
-    """(statusword, actual current uA, coil voltage in 10 mV)."""
-    return TPDO1_STRUCT.unpack_from(data, 0)
-
-
-def unpack_rpdo1(data) -> tuple[int, int]:
-    """(controlword, target current uA)."""
-    return RPDO1_STRUCT.unpack_from(data, 0)
 
 
 def pack_emcy(code: int, register: int, vendor: bytes = b"\0\0\0\0\0") -> bytes:

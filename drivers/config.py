@@ -31,18 +31,46 @@ class InterferometerConfig:
 
 @dataclass(frozen=True)
 class AmplifierConfig:
+    """The CiA 402 drive: transport, what the driver writes and checks at start-up by SDO
+    (drivers.canopen_setup), and the cyclic exchange (drivers.amplifier). Objects are
+    named "0xIIII" or "0xIIII:SS" (sub-index, default 0)."""
+
     interface: Literal["socketcan", "socketcand", "virtual"] = "socketcan"
     channel: str = field(default="can0", metadata=rng(doc="CAN channel (socketcan: interface name)"))
-    bitrate: int = field(default=1_000_000, metadata=rng(10_000, 1_000_000, "bus bit rate (socketcan: set with ip link)"))
+    bitrate: int = field(default=1_000_000, metadata=rng(10_000, 1_000_000, "bus bit rate (socketcan: set with ip link); used for the bus-load check"))
     host: str = field(default="127.0.0.1", metadata=rng(doc="socketcand server (interface socketcand only)"))
     port: int = field(default=29536, metadata=rng(1, 65535, "socketcand port"))
     node_id: int = field(default=1, metadata=rng(1, 127, "CANopen node id of the drive"))
-    tpdo_deadline_s: float = field(default=300e-6, metadata=rng(0.0, 1.0, "in-tick wait for this tick's TPDO1"))
-    tpdo_accept_late: bool = field(default=False, metadata=rng(doc="a TPDO1 that arrives before the next write() still counts"))
+    # -- identity (0x1000, 0x1018); -1 = not checked (printed in the start-up report) --------------
+    eds: str = field(default="", metadata=rng(doc="the drive's EDS file: object names, PDO-mappable and size checks ('' = standard objects, sizes by SDO)"))
+    device_type: int = field(default=-1, metadata=rng(-1, 0xFFFFFFFF, "0x1000 exactly (-1: only profile 402 in bits 0..15)"))
+    vendor_id: int = field(default=-1, metadata=rng(-1, 0xFFFFFFFF, "0x1018:1"))
+    product_code: int = field(default=-1, metadata=rng(-1, 0xFFFFFFFF, "0x1018:2"))
+    revision_number: int = field(default=-1, metadata=rng(-1, 0xFFFFFFFF, "0x1018:3"))
+    # -- mode, mapping, scaling -----------------------------------------------------------------------
+    mode_of_operation: int = field(default=10, metadata=rng(-128, 127, "0x6060, checked on 0x6061 (10 = cyclic synchronous torque)"))
+    rpdo1_mapping: tuple[str, ...] = field(default=("0x6040", "0x6071"), metadata=rng(doc="controlword, then the current (or torque) target"))
+    tpdo1_mapping: tuple[str, ...] = field(default=("0x6041", "0x6078", "0x6077"), metadata=rng(doc="statusword, then the actual current; more objects are only reported"))
+    target_a_per_lsb: float = field(default=0.0, metadata=rng(0.0, 1.0, "A per unit of the target object (0: per mille of rated current 0x6075, for 0x6071)"))
+    actual_a_per_lsb: float = field(default=0.0, metadata=rng(0.0, 1.0, "A per unit of the actual-current object (0: per mille of 0x6075, for 0x6078/0x6077)"))
+    current_limit_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "driver-side clamp of the command (also limited by the drive's 0x6072/0x6073)"))
+    # -- heartbeat and watchdog -----------------------------------------------------------------------------
+    heartbeat_producer_s: float = field(default=0.1, metadata=rng(0.001, 65.0, "0x1017: the drive's heartbeat period"))
+    heartbeat_max_age_s: float = field(default=0.35, metadata=rng(0.002, 100.0, "in the loop: no heartbeat for this long = actuator fault"))
+    watchdog: Literal["rpdo_event_timer", "heartbeat_consumer"] = field(default="rpdo_event_timer", metadata=rng(doc="what the drive monitors: RPDO1 (0x1400:5) or the master's heartbeat (0x1016)"))
+    watchdog_timeout_s: float = field(default=5e-3, metadata=rng(1e-3, 65.0, "the drive reacts (0x6007) when RPDO1 / the master heartbeat stops for this long"))
+    master_node_id: int = field(default=0x7F, metadata=rng(1, 127, "node id of this master's heartbeat (watchdog = heartbeat_consumer)"))
+    master_heartbeat_s: float = field(default=1e-3, metadata=rng(1e-4, 10.0, "period of the master heartbeat sent from the tick (watchdog = heartbeat_consumer)"))
+    abort_connection_option: int = field(default=1, metadata=rng(1, 3, "0x6007: 1 fault, 2 disable voltage, 3 quick stop"))
+    # -- start-up and cyclic exchange ----------------------------------------------------------------------
+    sdo_timeout_s: float = field(default=0.3, metadata=rng(1e-3, 10.0, "wait for one SDO answer"))
+    boot_timeout_s: float = field(default=5.0, metadata=rng(0.0, 60.0, "wait for a booting drive to answer SDO"))
+    step_timeout_s: float = field(default=0.1, metadata=rng(1e-3, 10.0, "wait per step of the enable sequence / for NMT operational"))
+    tpdo_deadline_s: float = field(default=300e-6, metadata=rng(0.0, 1.0, "in-tick wait for the TPDO1 of this tick's SYNC"))
+    tpdo_accept_late: bool = field(default=False, metadata=rng(doc="a TPDO1 that arrives before the next tick's RPDO1 still counts"))
     tpdo_miss_tolerance: int = field(default=0, metadata=rng(0, 100, "consecutive missing TPDO1 tolerated"))
-    step_timeout_s: float = field(default=0.1, metadata=rng(1e-3, 10.0, "wait per step of the enable sequence"))
-    heartbeat_timeout_s: float = field(default=0.35, metadata=rng(0.0, 10.0, "wait for a heartbeat at start-up (0 = don't)"))
-    current_limit_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "driver-side clamp of the command"))
+    max_bus_load: float = field(default=0.75, metadata=rng(0.01, 1.0, "refuse a mapping whose RPDO1 + SYNC + TPDO1 (+ heartbeats) per period exceed this share of the bus"))
+    emcy_warnings: tuple[int, ...] = field(default=(), metadata=rng(0, 0xFFFF, "EMCY codes of this drive that are warnings (besides 0x8110, 0x8120)"))
 
 
 @dataclass(frozen=True)

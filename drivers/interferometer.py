@@ -2,7 +2,8 @@
 tick, one 10-byte position frame back (framing in drivers.interferometer_framing).
 Supplies the measured position y = x of eq. 1 to the loop, in metres.
 
-Hot path (`sample`): one write of a constant byte, reads into a preallocated buffer,
+Hot path (`sample`, or `trigger`/`receive`/`finish` when HwAxis overlaps it with the
+amplifier's exchange): one write of a constant byte, reads into a preallocated buffer,
 no logging, no exceptions for device problems: a fault code and a constant detail.
 """
 
@@ -71,6 +72,11 @@ class Interferometer:
         self._tolerance = cfg.bad_frame_tolerance
         self._expected = -1      # seq of the next trigger's answer (-1: accept any, after a resync)
         self._consecutive_bad = 0
+        self._this_seq = -1
+        self._err = _NO_ERR
+        self._code = -1
+        self.done = True
+        self.deadline = 0.0
         self.position_m = 0.0
         self.count = 0
         self.status = 0
@@ -198,81 +204,125 @@ class Interferometer:
             raise HalError("port not open", device=self.device)
 
     # -- hot path --------------------------------------------------------------------
+    # sample() = trigger() + wait/receive() until done + finish(). HwAxis calls the parts
+    # itself to overlap this round trip with the amplifier's (one select on both).
     def sample(self) -> int:
         """Trigger, read one frame; returns a FAULT_* code (tick-safe)."""
-        fd = self._fd
-        if fd < 0:
-            self.detail = D_CLOSED
-            return FAULT_SENSOR
-        p = self._parser
+        if not self.trigger():
+            return self.finish()
         perf = time.perf_counter
-        deadline = perf() + self._timeout_s
-        err = _NO_ERR
-        answer = False
+        rl, none = self._rl, self._none
+        while not self.done:
+            remaining = self.deadline - perf()
+            if remaining <= 0.0:
+                break
+            r, _, _ = select.select(rl, none, none, remaining)
+            if r:
+                self.receive()
+        return self.finish()
+
+    def trigger(self) -> bool:
+        """Take in late answers, write one 'P' and arm the deadline. False on an I/O error
+        or a closed port (finish() then reports it)."""
+        fd = self._fd
+        self.done = False
+        self._err = _NO_ERR
+        self._code = -1
+        if fd < 0:
+            self._code = FAULT_SENSOR
+            self.detail = D_CLOSED
+            self.done = True
+            return False
+        p = self._parser
         # the board numbers every frame it sends: the answer to this trigger carries
         # `this_seq`; frames "behind" it answer earlier, timed-out triggers and are skipped
         this_seq = self._expected
+        self._this_seq = this_seq
         if this_seq >= 0:
             self._expected = (this_seq + 1) & 0xFF
         try:
-            # late answers may already be waiting: take them in before triggering
             fcntl.ioctl(fd, termios.FIONREAD, self._inq, True)
             if self._inq[0] > 0:
                 self._iov[0] = p.tail()
                 p.commit(os.readv(fd, self._iov))
             os.write(fd, REQ_POSITION)
-            while True:
-                while p.next_frame():
-                    if not p.crc_ok:
-                        err = _E_CRC
-                        continue
-                    seq = p.seq
-                    gap = False
-                    if this_seq >= 0:
-                        d = (seq - this_seq) & 0xFF
-                        if d >= 128:
-                            self.late_frames += 1    # answer to an earlier trigger
-                            continue
-                        if d != 0:
-                            gap = True               # frames lost, or the board skipped
-                    self._expected = (seq + 1) & 0xFF
-                    answer = True
-                    status = p.status
-                    if not status & ST_BEAM_OK:
-                        self.detail = D_BEAM
-                        self.status = status
-                        return FAULT_BEAM            # never tolerated
-                    if status & ST_OVERFLOW:
-                        self.detail = D_OVERFLOW
-                        return FAULT_SENSOR          # the count is wrong: never tolerated
-                    if status & ST_NO_REF and self.cfg.require_reference:
-                        self.detail = D_NO_REF
-                        return FAULT_SENSOR
-                    if gap:
-                        err = _E_SEQ
-                    elif status & ST_GLITCH:
-                        err = _E_GLITCH
-                    else:
-                        err = _NO_ERR
-                        self.count = p.count
-                        self.status = status
-                        self.position_m = p.count * self.m_per_count
-                    break
-                if answer:
-                    break
-                remaining = deadline - perf()
-                if remaining <= 0.0:
-                    break
-                r, _, _ = select.select(self._rl, self._none, self._none, remaining)
-                if r:
-                    self._iov[0] = p.tail()
-                    p.commit(os.readv(fd, self._iov))
         except OSError:
-            self.detail = D_IO
-            self.bad_frames += 1
-            return FAULT_SENSOR
-        if not answer and err == _NO_ERR:
+            self._io_error()
+            return False
+        self.deadline = time.perf_counter() + self._timeout_s
+        self._take()
+        return True
+
+    def _io_error(self) -> None:
+        self.detail = D_IO
+        self.bad_frames += 1
+        self._code = FAULT_SENSOR
+        self.done = True
+
+    def receive(self) -> None:
+        """The port is readable: read what is there and look for this trigger's frame."""
+        if self.done:
+            return
+        p = self._parser
+        try:
+            self._iov[0] = p.tail()
+            p.commit(os.readv(self._fd, self._iov))
+        except OSError:
+            self._io_error()
+            return
+        self._take()
+
+    def _take(self) -> None:
+        p = self._parser
+        this_seq = self._this_seq
+        while p.next_frame():
+            if not p.crc_ok:
+                self._err = _E_CRC
+                continue
+            seq = p.seq
+            gap = False
+            if this_seq >= 0:
+                d = (seq - this_seq) & 0xFF
+                if d >= 128:
+                    self.late_frames += 1    # answer to an earlier trigger
+                    continue
+                if d != 0:
+                    gap = True               # frames lost, or the board skipped
+            self._expected = (seq + 1) & 0xFF
+            self.done = True
+            status = p.status
+            if not status & ST_BEAM_OK:
+                self.detail = D_BEAM
+                self.status = status
+                self._code = FAULT_BEAM            # never tolerated
+                return
+            if status & ST_OVERFLOW:
+                self.detail = D_OVERFLOW
+                self._code = FAULT_SENSOR          # the count is wrong: never tolerated
+                return
+            if status & ST_NO_REF and self.cfg.require_reference:
+                self.detail = D_NO_REF
+                self._code = FAULT_SENSOR
+                return
+            if gap:
+                self._err = _E_SEQ
+            elif status & ST_GLITCH:
+                self._err = _E_GLITCH
+            else:
+                self._err = _NO_ERR
+                self.count = p.count
+                self.status = status
+                self.position_m = p.count * self.m_per_count
+            return
+
+    def finish(self) -> int:
+        """This trigger's result: FAULT_NONE, FAULT_SENSOR or FAULT_BEAM."""
+        if self._code >= 0:
+            return self._code
+        err = self._err
+        if not self.done and err == _NO_ERR:
             err = _E_TIMEOUT
+        self.done = True
         if err == _NO_ERR:
             self._consecutive_bad = 0
             return FAULT_NONE

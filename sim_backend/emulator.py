@@ -1,6 +1,7 @@
 """The emulated stage in real time as devices: the friction plant of eq. 1
 (sim_backend.plant.FrictionStage) behind the interferometer board on a pseudo-terminal
-and the CiA 402 amplifier on a socketcand-protocol CAN server on 127.0.0.1, so the `hw`
+and the CiA 402 amplifier (a CANopen node from config/eds/nctf-emu-vcm.eds,
+sim_backend.canopen_drive) on a socketcand-protocol CAN server on 127.0.0.1, so the `hw`
 backend's real drivers run end to end without hardware.
 
 One selector loop (pty master, TCP sockets, a wake-up pipe) in one thread; the plant is
@@ -24,10 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers import cia402_framing as cf
 from hal.config import from_mapping, read_toml, rng
 from hal.errors import ConfigError, NctfError
-from sim_backend.devices import Cia402Drive, Faults, InterferometerBoard
+from sim_backend.canopen_drive import CanopenDrive
+from sim_backend.devices import Faults, InterferometerBoard
 from sim_backend.params import StageParams
 from sim_backend.socketcand_server import SocketcandClient
 
@@ -43,9 +44,9 @@ class EmulatorConfig:
     control_port: int = field(default=29537, metadata=rng(0, 65535, "fault-injection port (0 = any free)"))
     node_id: int = field(default=1, metadata=rng(1, 127, "CANopen node id of the drive"))
     period_s: float = field(default=400e-6, metadata=rng(1e-6, 1.0, "integration period of the plant (sub-steps inside)"))
-    rpdo_timeout_s: float = field(default=5e-3, metadata=rng(1e-4, 10.0, "drive watchdog: no RPDO1 while enabled -> EMCY 0x8250"))
+    eds: str = field(default="", metadata=rng(doc="EDS of the emulated drive ('' = config/eds/nctf-emu-vcm.eds)"))
+    boot_delay_s: float = field(default=0.2, metadata=rng(0.0, 10.0, "power-on / NMT reset -> boot-up message"))
     overcurrent_trip_a: float = field(default=6.5, metadata=rng(0.0, 100.0, "target beyond this -> EMCY 0x2310"))
-    heartbeat_period_s: float = field(default=0.1, metadata=rng(1e-3, 10.0, "NMT heartbeat period"))
     max_advance_s: float = field(default=1.0, metadata=rng(1e-3, 100.0, "longest single plant advance (after a stall)"))
     seed: int = field(default=0, metadata=rng(0, 2**31, "plant noise seed"))
     rt_priority: int = field(default=0, metadata=rng(0, 99, "SCHED_FIFO priority of the emulator thread (0 = normal); best effort"))
@@ -55,6 +56,9 @@ class EmulatorConfig:
 class EmulatorFile:
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
     stage: StageParams = field(default_factory=StageParams)
+
+
+DEFAULT_EDS = Path(__file__).resolve().parents[1] / "config" / "eds" / "nctf-emu-vcm.eds"
 
 
 def load_emulator_config(path: str | Path) -> EmulatorFile:
@@ -85,12 +89,11 @@ class Emulator:
         self._timers: list[tuple[float, int, Any]] = []   # (due, n, callable)
         self._n = 0
         self.board = InterferometerBoard(plant, self.faults, cfg.identity, self._sync, self._emit_serial)
-        self.drive = Cia402Drive(plant, self.faults, cfg.node_id, params, self._sync, self._emit_can,
-                                 rpdo_timeout_s=cfg.rpdo_timeout_s, overcurrent_trip_a=cfg.overcurrent_trip_a,
-                                 heartbeat_period_s=cfg.heartbeat_period_s)
+        self.drive = CanopenDrive(plant, self.faults, cfg.node_id, params, cfg.eds or str(DEFAULT_EDS),
+                                  self._sync, self._emit_can, boot_delay_s=cfg.boot_delay_s,
+                                  overcurrent_trip_a=cfg.overcurrent_trip_a)
+        self.drive.power_on(time.monotonic())
         self._can_clients: list[SocketcandClient] = []
-        self._rpdo_cob = cf.RPDO1_BASE + cfg.node_id
-        self.last_rpdo: tuple[int, int] | None = None      # (controlword, target uA) of the last RPDO1 heard
         self._ctl_clients: dict[socket.socket, str] = {}
         self._thread: threading.Thread | None = None
         self._running = False
@@ -172,9 +175,6 @@ class Emulator:
     # -- inputs --------------------------------------------------------------------------------------
     def _on_can_frame(self, client: SocketcandClient, cob: int, data: bytes) -> None:
         self._bus_out(cob, data, sender=client)        # other listeners on the bus see it too
-        if cob == self._rpdo_cob and len(data) >= 6:
-            # what the host last commanded (for tests in another process): controlword, uA
-            self.last_rpdo = cf.unpack_rpdo1(data)
         self.drive.on_frame(cob, data, time.monotonic())
 
     def _handle(self, key: selectors.SelectorKey) -> None:
@@ -303,8 +303,11 @@ class Emulator:
                 "applied_current_a": p.applied_current_a, "time_s": p.time_s,
                 "drive_state": d.state, "statusword": d.statusword(), "nmt_state": d.nmt_state,
                 "fault_code": d.fault_code, "rpdo_count": d.rpdo_count, "tpdo_count": d.tpdo_count,
-                "last_rpdo_controlword": None if self.last_rpdo is None else self.last_rpdo[0],
-                "last_rpdo_current_a": None if self.last_rpdo is None else self.last_rpdo[1] * 1e-6,
+                "sync_count": d.sync_count, "bootups": d.bootups, "emcy_sent": list(d.emcy_sent),
+                "last_rpdo_controlword": d.last_rpdo_cw, "last_rpdo_current_a": d.last_rpdo_target_a,
+                "mode": d.value(0x6060), "heartbeat_ms": d.value(0x1017),
+                "rpdo_event_timer_ms": d.rpdo.event_timer_ms, "heartbeat_consumer": d.value(0x1016, 1),
+                "abort_connection_option": d.value(0x6007),
                 "triggers": self.board.triggers, "frames_sent": self.board.frames_sent,
                 "can_clients": len(self._can_clients), "faults": dataclasses.asdict(self.faults),
             }
