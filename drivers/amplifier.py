@@ -1,20 +1,25 @@
-"""VCM amplifier driver: a CiA 402 drive in cyclic current mode on CAN (python-can),
-framing in drivers.cia402_framing. It applies the current i of eq. 1 (force Kf i).
+"""VCM amplifier driver: a CiA 402 drive in cyclic synchronous torque (or vendor current)
+mode on CAN. It applies the current i of eq. 1 (force Kf i).
 
-Real-time rules: no python-can Notifier and no thread; the tick drains the bus with
-`recv(timeout=0)`, sends one RPDO1 and polls for this tick's TPDO1 up to a deadline.
-The driver turns EMCY, a fault statusword, a lost operational state or a missing TPDO1
-into a fault and never re-enables the drive by itself.
+Start-up (`configure`) is done by SDO with the `canopen` package (drivers.canopen_setup),
+whose network is then disconnected: the loop uses a plain python-can bus, no Notifier, no
+thread. Each tick: drain with `recv(timeout=0)` (EMCY, heartbeat, a late TPDO1), send
+RPDO1 (controlword + target) and SYNC (CiA 301 7.2.5: the drive latches the RPDO at the
+SYNC and sends the TPDO1 sampled at it), then take that TPDO1 (statusword + actual
+current). EMCY faults, a fault statusword, a lost operational state, a stale heartbeat
+or a missing TPDO1 are a fault; the driver never re-enables the drive by itself.
 """
 
 from __future__ import annotations
 
 import socket
+import struct
 import time
 from typing import Any, Callable
 
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
 from drivers import cia402_framing as f
+from drivers.canopen_setup import DriveReport, start_up
 from drivers.config import AmplifierConfig
 
 D_EMCY = "amplifier: EMCY received"
@@ -22,14 +27,34 @@ D_FAULT_SW = "amplifier: statusword reports a fault"
 D_LEFT_ENABLED = "amplifier: drive left operation enabled"
 D_NO_TPDO = "amplifier: TPDO1 missing"
 D_NMT = "amplifier: drive left NMT operational"
+D_HB_AGE = "amplifier: no heartbeat from the drive within heartbeat_max_age_s"
+D_TPDO_LEN = "amplifier: TPDO1 of the wrong length (garbled, or the mapping changed)"
 D_BUS = "amplifier: CAN bus error"
 D_CLOSED = "amplifier: bus not open"
+D_NOT_CONFIGURED = "amplifier: not configured"
 
-_POLL_S = 2e-3   # retry interval of the start-up requests
+_POLL_S = 2e-3   # pause between the steps of the enable sequence
+
+
+def bus_fd(bus: Any) -> int:
+    """A descriptor that select() can wait on for this bus, or -1 (poll instead).
+    socketcan: the raw socket; socketcand: its TCP socket (python-can 4.6 keeps it private)."""
+    try:
+        return int(bus.fileno())
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        pass
+    sock = getattr(bus, "_SocketCanDaemonBus__socket", None)
+    if sock is not None:
+        try:
+            return sock.fileno()
+        except OSError:
+            return -1
+    return -1
 
 
 class Amplifier:
-    """One CiA 402 drive. `exchange(controlword, current_a)` is the tick call."""
+    """One CiA 402 drive. Tick calls: `send_cycle(controlword, current_a)`, then `poll()`
+    until `tpdo_done` or the deadline, then `finish()`; `exchange()` does all three."""
 
     def __init__(self, cfg: AmplifierConfig, bus_factory: Callable[..., Any] | None = None) -> None:
         self.cfg = cfg
@@ -41,38 +66,58 @@ class Amplifier:
         self.device = f"amplifier node {cfg.node_id} on {where}"
         self._bus_factory = bus_factory
         self._bus = None
+        self.fd = -1
+        self.report: DriveReport | None = None
         self.tpdo_id = f.TPDO1_BASE + self.node
         self.rpdo_id = f.RPDO1_BASE + self.node
         self.emcy_id = f.EMCY_BASE + self.node
         self.hb_id = f.HEARTBEAT_BASE + self.node
-        self._msg = None
+        self._rpdo_msg = None
+        self._sync_msg = None
+        self._master_hb_msg = None
+        self._master_hb_every = 0        # ticks between master heartbeats (0 = none)
+        self._master_hb_count = 0
+        self._rpdo_st = struct.Struct("<Hh")
+        self._tpdo_st = struct.Struct("<Hh")
+        self._tpdo_len = 4
+        self._target_per_a = 1.0
+        self._actual_a_per_lsb = 1.0
+        self._target_max = 0
         self._deadline_s = cfg.tpdo_deadline_s
         self._accept_late = cfg.tpdo_accept_late
         self._tolerance = cfg.tpdo_miss_tolerance
         self._limit_a = cfg.current_limit_a
+        self._hb_max_age_s = cfg.heartbeat_max_age_s
+        self._warnings = frozenset(cfg.emcy_warnings)
         self._awaiting = False
         self._misses = 0
         self._expect_enabled = False
         self._expect_operational = False
+        self._last_hb_s = 0.0
         self._fault_detail = ""        # latched by the frame handler
+        self.tpdo_done = True
+        self.deadline = 0.0
         # last values seen
         self.statusword = -1
         self.actual_current_a = 0.0
-        self.coil_voltage_v = 0.0
         self.nmt_state = -1
         self.last_emcy_code = -1
         self.last_emcy_register = 0
+        self.last_warning_code = -1
+        self.warnings = 0
         self.tpdo_count = 0
         self.missed_tpdo = 0
         self.detail = ""
 
     # -- set-up (not tick-safe) ----------------------------------------------------------
-    def open(self) -> None:
+    def _open_bus(self, filtered: bool) -> Any:
         import can
 
         cfg = self.cfg
-        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (self.tpdo_id, self.emcy_id, self.hb_id)]
-        kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel, "can_filters": filters}
+        kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
+        if filtered:
+            kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                     for i in (self.tpdo_id, self.emcy_id, self.hb_id)]
         if cfg.interface == "socketcand":
             # python-can retries a refused connection for 10 s: probe first for a clear message
             try:
@@ -81,19 +126,67 @@ class Amplifier:
                 raise HalError(f"cannot connect to the socketcand server: {exc} (is `nctf emulate` running?)",
                                device=self.device) from None
             kwargs.update(host=cfg.host, port=cfg.port, tcp_tune=True)
+        elif cfg.interface == "socketcan":
+            kwargs["bitrate"] = cfg.bitrate
         try:
             factory = self._bus_factory or can.Bus
-            self._bus = factory(**kwargs)
+            return factory(**kwargs)
         except Exception as exc:  # noqa: BLE001 - python-can raises many kinds
             raise HalError(f"cannot open the CAN bus: {type(exc).__name__}: {exc}", device=self.device) from None
-        self._msg = can.Message(arbitration_id=self.rpdo_id, data=bytearray(f.RPDO1_LEN), is_extended_id=False)
+
+    def open(self) -> None:
+        """Only the socketcand probe (a clear error before any wait); configure() opens."""
+        if self.cfg.interface == "socketcand":
+            self._open_bus(False).shutdown()
+
+    def configure(self, period_s: float) -> DriveReport:
+        """SDO start-up on a canopen network (then disconnected), then the plain bus of
+        the loop. Raises HalError (the drive left disabled) on any mismatch."""
+        self.close()
+        self._fault_detail = ""
+        self._expect_enabled = self._expect_operational = False
+        rep = start_up(self.cfg, self.device, period_s, self._open_bus(False))
+        self.report = rep
+        self._build(rep, period_s)
+        self._bus = self._open_bus(True)
+        self.fd = bus_fd(self._bus)
+        self._last_hb_s = time.perf_counter()
+        self.nmt_state = rep.nmt_state
+        self.statusword = rep.statusword
+        self._expect_operational = True
+        return rep
+
+    def _build(self, rep: DriveReport, period_s: float) -> None:
+        import can
+
+        rfmt = "<" + "".join(f.int_format(m.bits, m.signed) for m in rep.rpdo1)
+        tfmt = "<" + "".join(f.int_format(m.bits, m.signed) for m in rep.tpdo1)
+        self._rpdo_st = struct.Struct(rfmt)
+        self._tpdo_st = struct.Struct(tfmt)
+        self._tpdo_len = self._tpdo_st.size
+        t = rep.rpdo1[1]
+        self._target_max = (1 << (t.bits - 1)) - 1 if t.signed else (1 << t.bits) - 1
+        self._target_per_a = 1.0 / rep.target_a_per_lsb
+        self._actual_a_per_lsb = rep.actual_a_per_lsb
+        self._limit_a = rep.current_limit_a
+        self._rpdo_msg = can.Message(arbitration_id=self.rpdo_id, data=bytearray(self._rpdo_st.size), is_extended_id=False)
+        self._sync_msg = can.Message(arbitration_id=f.SYNC_ID, data=bytearray(0), is_extended_id=False)
+        if self.cfg.watchdog == "heartbeat_consumer":
+            self._master_hb_msg = can.Message(arbitration_id=f.HEARTBEAT_BASE + self.cfg.master_node_id,
+                                              data=bytearray((f.HB_OPERATIONAL,)), is_extended_id=False)
+            self._master_hb_every = max(1, int(self.cfg.master_heartbeat_s / period_s))
+        else:
+            self._master_hb_msg = None
+            self._master_hb_every = 0
 
     def close(self) -> None:
         bus, self._bus = self._bus, None
+        self.fd = -1
         if bus is None:
             return
         try:
             self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
+            bus.send(self._sync_msg)
             import can
             bus.send(can.Message(arbitration_id=f.NMT_ID, data=f.nmt(f.NMT_PRE_OPERATIONAL, self.node), is_extended_id=False))
         except Exception:  # noqa: BLE001
@@ -105,38 +198,24 @@ class Amplifier:
 
     def _require_bus(self):
         if self._bus is None:
-            raise HalError("bus not open", device=self.device)
+            raise HalError("not configured (bus not open)", device=self.device)
         return self._bus
 
-    def _send_rpdo(self, bus, controlword: int, current_ua: int) -> None:
-        msg = self._msg
-        f.RPDO1_STRUCT.pack_into(msg.data, 0, controlword, current_ua)
+    def _send_rpdo(self, bus, controlword: int, target: int) -> None:
+        msg = self._rpdo_msg
+        self._rpdo_st.pack_into(msg.data, 0, controlword, target)
         bus.send(msg)
-
-    def _wait_tpdo(self, timeout_s: float) -> bool:
-        """Wait (blocking, set-up only) for one TPDO1; handles EMCY and heartbeat too."""
-        bus = self._require_bus()
-        end = time.monotonic() + timeout_s
-        self._awaiting = True
-        while True:
-            left = end - time.monotonic()
-            if left <= 0:
-                return False
-            msg = bus.recv(timeout=left)
-            if msg is not None:
-                self._handle(msg)
-                if not self._awaiting:
-                    return True
 
     def _emcy_text(self) -> str:
         if self.last_emcy_code < 0:
             return "no EMCY received"
-        return f"last EMCY 0x{self.last_emcy_code:04X} ({f.emcy_name(self.last_emcy_code)}, error register 0x{self.last_emcy_register:02X})"
+        return (f"last EMCY 0x{self.last_emcy_code:04X} ({f.emcy_name(self.last_emcy_code)}, error register "
+                f"0x{self.last_emcy_register:02X})")
 
     def _sw_text(self) -> str:
         if self.statusword < 0:
             return "no statusword yet"
-        return f"statusword 0x{self.statusword:04X} ({f.sw_state_name(self.statusword)})"
+        return f"statusword {f.statusword_text(self.statusword)}"
 
     def drain(self) -> None:
         bus = self._require_bus()
@@ -145,47 +224,29 @@ class Amplifier:
             self._handle(msg)
             msg = bus.recv(timeout=0.0)
 
-    def start(self) -> None:
-        """Heartbeat check, NMT start, one exchange to read the statusword."""
-        import can
-
+    def _cycle_blocking(self, controlword: int, what: str) -> int:
+        """One RPDO1(controlword, 0) + SYNC, wait for its TPDO1 (set-up only). Returns the
+        statusword; HalError if none within step_timeout_s."""
         bus = self._require_bus()
-        cfg = self.cfg
-        self._expect_enabled = self._expect_operational = False
-        self._fault_detail = ""
         self.drain()
-        if cfg.heartbeat_timeout_s > 0 and self.nmt_state < 0:
-            end = time.monotonic() + cfg.heartbeat_timeout_s
-            while self.nmt_state < 0 and time.monotonic() < end:
-                msg = bus.recv(timeout=max(0.0, end - time.monotonic()))
-                if msg is not None:
-                    self._handle(msg)
-            if self.nmt_state < 0:
-                raise HalError(f"no heartbeat (id 0x{self.hb_id:03X}) within {cfg.heartbeat_timeout_s:g} s: "
-                               "is the drive powered, on this bus, with this node id?", device=self.device)
-        bus.send(can.Message(arbitration_id=f.NMT_ID, data=f.nmt(f.NMT_START, self.node), is_extended_id=False))
-        sw = self._request(f.CW_SHUTDOWN, "NMT start + shutdown")
-        if f.sw_fault(sw):
-            raise HalError(f"the drive is in fault: {self._sw_text()}, {self._emcy_text()}; clear the cause and reset",
-                           code="actuator", device=self.device)
-        self._expect_operational = True
-        self._fault_detail = ""
-
-    def _request(self, controlword: int, what: str) -> int:
-        """Send RPDO1(controlword, 0 A) until a TPDO1 answers; returns the statusword."""
-        bus = self._require_bus()
+        self._send_rpdo(bus, controlword, 0)
+        bus.send(self._sync_msg)
+        self._awaiting = True
         end = time.monotonic() + self.cfg.step_timeout_s
-        while time.monotonic() < end:
-            self._send_rpdo(bus, controlword, 0)
-            if self._wait_tpdo(min(_POLL_S * 5, max(0.0, end - time.monotonic()))):
-                return self.statusword
-        raise HalError(f"{what}: no TPDO1 (id 0x{self.tpdo_id:03X}) answered RPDO1 (id 0x{self.rpdo_id:03X}) "
-                       f"within {self.cfg.step_timeout_s:g} s; {self._sw_text()}, heartbeat NMT state "
-                       f"{'none' if self.nmt_state < 0 else hex(self.nmt_state)}", device=self.device)
+        while self._awaiting:
+            left = end - time.monotonic()
+            if left <= 0:
+                self._awaiting = False
+                raise HalError(f"{what}: no TPDO1 (id 0x{self.tpdo_id:03X}) answered SYNC within "
+                               f"{self.cfg.step_timeout_s:g} s; {self._sw_text()}", device=self.device)
+            msg = bus.recv(timeout=left)
+            if msg is not None:
+                self._handle(msg)
+        return self.statusword
 
     def enable_sequence(self) -> None:
         """CiA 402: 0x06 shutdown -> ready to switch on; 0x07 -> switched on; 0x0F ->
-        operation enabled. Each step is checked on the statusword within step_timeout_s."""
+        operation enabled, by RPDO1 + SYNC, each step checked on the statusword."""
         self.drain()
         if self._fault_detail:
             raise HalError(f"cannot enable: {self._fault_detail}; {self._sw_text()}, {self._emcy_text()}",
@@ -193,32 +254,42 @@ class Amplifier:
         steps = ((f.CW_SHUTDOWN, f.SW_READY_TO_SWITCH_ON, "shutdown 0x06"),
                  (f.CW_SWITCH_ON, f.SW_SWITCHED_ON, "switch on 0x07"),
                  (f.CW_ENABLE_OPERATION, f.SW_OPERATION_ENABLED, "enable operation 0x0F"))
-        for cw, want, what in steps:
-            end = time.monotonic() + self.cfg.step_timeout_s
-            while True:
-                sw = self._request(cw, f"controlword {what}")
-                if f.sw_fault(sw):
-                    self._send_rpdo(self._bus, f.CW_SHUTDOWN, 0)
-                    raise HalError(f"controlword {what}: drive answered {self._sw_text()}, {self._emcy_text()}",
-                                   code="actuator", device=self.device)
-                if f.sw_is(sw, want):
-                    break
-                if time.monotonic() >= end:
-                    self._send_rpdo(self._bus, f.CW_SHUTDOWN, 0)
-                    raise HalError(f"controlword {what}: drive stayed in {self._sw_text()} for "
-                                   f"{self.cfg.step_timeout_s:g} s", code="actuator", device=self.device)
-                time.sleep(_POLL_S)
+        try:
+            for cw, want, what in steps:
+                end = time.monotonic() + self.cfg.step_timeout_s
+                while True:
+                    sw = self._cycle_blocking(cw, f"controlword {what}")
+                    if f.sw_fault(sw):
+                        raise HalError(f"controlword {what}: drive answered {self._sw_text()}, {self._emcy_text()}",
+                                       code="actuator", device=self.device)
+                    if not sw & f.SW_BIT_REMOTE:
+                        raise HalError(f"controlword {what}: statusword bit 9 (remote) cleared: {self._sw_text()}",
+                                       code="actuator", device=self.device)
+                    if f.sw_is(sw, want):
+                        break
+                    if time.monotonic() >= end:
+                        raise HalError(f"controlword {what}: drive stayed in {self._sw_text()} for "
+                                       f"{self.cfg.step_timeout_s:g} s", code="actuator", device=self.device)
+                    time.sleep(_POLL_S)
+        except BaseException:
+            self.disable()
+            raise
         self._awaiting = False
         self._misses = 0
         self._fault_detail = ""
         self._expect_enabled = True
 
     def disable(self) -> None:
-        """Zero current + controlword shutdown (one frame, no wait: callable in the tick)."""
+        """Zero current + controlword shutdown, latched at a SYNC (two frames, no wait:
+        callable in the tick)."""
         self._expect_enabled = False
         bus = self._bus
         if bus is not None:
-            self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
+            try:
+                self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
+                bus.send(self._sync_msg)
+            except Exception:  # noqa: BLE001 - disabling must not raise; the watchdog is the backstop
+                pass
 
     def fault_reset(self) -> bool:
         """Rising edge on controlword bit 7, then check the statusword. True when the
@@ -232,10 +303,10 @@ class Amplifier:
             bus.send(can.Message(arbitration_id=f.NMT_ID, data=f.nmt(f.NMT_START, self.node), is_extended_id=False))
         self._fault_detail = ""
         try:
-            self._request(f.CW_SHUTDOWN, "fault reset (edge low)")
+            self._cycle_blocking(f.CW_SHUTDOWN, "fault reset (edge low)")
             if f.sw_fault(self.statusword):
-                self._request(f.CW_FAULT_RESET, "fault reset 0x80")
-                sw = self._request(f.CW_SHUTDOWN, "fault reset (after)")
+                self._cycle_blocking(f.CW_FAULT_RESET, "fault reset 0x80")
+                sw = self._cycle_blocking(f.CW_SHUTDOWN, "fault reset (after)")
             else:
                 sw = self.statusword
         except HalError:
@@ -243,6 +314,7 @@ class Amplifier:
         self._fault_detail = ""
         self._awaiting = False
         self._misses = 0
+        self._last_hb_s = time.perf_counter()
         self._expect_operational = True
         return not f.sw_fault(sw)
 
@@ -250,11 +322,15 @@ class Amplifier:
     def _handle(self, msg) -> None:
         cob = msg.arbitration_id
         data = msg.data
-        if cob == self.tpdo_id and len(data) >= f.TPDO1_LEN:
-            sw, ua, v10 = f.TPDO1_STRUCT.unpack_from(data, 0)
+        if cob == self.tpdo_id:
+            if len(data) != self._tpdo_len:
+                if not self._fault_detail:
+                    self._fault_detail = D_TPDO_LEN
+                return
+            vals = self._tpdo_st.unpack_from(data, 0)
+            sw = vals[0]
             self.statusword = sw
-            self.actual_current_a = ua * 1e-6
-            self.coil_voltage_v = v10 * f.V_PER_LSB
+            self.actual_current_a = vals[1] * self._actual_a_per_lsb
             self.tpdo_count += 1
             if self._awaiting:
                 self._awaiting = False
@@ -267,40 +343,46 @@ class Amplifier:
                     self._fault_detail = D_LEFT_ENABLED
         elif cob == self.emcy_id:
             code, reg = f.unpack_emcy(data)
-            if code != f.EMCY_NO_ERROR:
-                self.last_emcy_code = code
-                self.last_emcy_register = reg
-                if not self._fault_detail:
-                    self._fault_detail = D_EMCY
+            if code == f.EMCY_NO_ERROR:
+                return
+            if code in f.EMCY_WARNINGS or code in self._warnings:
+                self.last_warning_code = code
+                self.warnings += 1
+                return
+            self.last_emcy_code = code
+            self.last_emcy_register = reg
+            if not self._fault_detail:
+                self._fault_detail = D_EMCY
         elif cob == self.hb_id and len(data) >= 1:
-            state = data[0]
+            state = data[0] & 0x7F
             self.nmt_state = state
+            self._last_hb_s = time.perf_counter()
             if self._expect_operational and state != f.HB_OPERATIONAL and not self._fault_detail:
                 self._fault_detail = D_NMT
 
     # -- hot path --------------------------------------------------------------------------------
-    def exchange(self, controlword: int, current_a: float) -> int:
-        """One tick: drain, RPDO1, poll for TPDO1 until the deadline. Returns FAULT_NONE or
-        FAULT_ACTUATOR (`detail` says why). Once a fault is seen in this call, the frame
-        sent is zero current + shutdown, never the requested current."""
+    def send_cycle(self, controlword: int, current_a: float) -> int:
+        """Tick, first half: drain, RPDO1 (controlword, target) + SYNC. A fault seen in the
+        drain replaces the command by zero + shutdown. Returns FAULT_NONE or FAULT_ACTUATOR."""
         bus = self._bus
+        self.tpdo_done = True
         if bus is None:
             self.detail = D_CLOSED
             return FAULT_ACTUATOR
-        perf = time.perf_counter
         try:
             msg = bus.recv(0.0)
             while msg is not None:
                 self._handle(msg)
                 msg = bus.recv(0.0)
-            if self._awaiting:            # the previous tick's TPDO1 never came (accept_late mode)
+            now = time.perf_counter()
+            if self._awaiting:            # the previous SYNC's TPDO1 never came (accept_late mode)
                 self._awaiting = False
-                self._misses += 1
-                self.missed_tpdo += 1
-                if self._misses > self._tolerance and not self._fault_detail:
-                    self._fault_detail = D_NO_TPDO
+                self._miss()
+            if now - self._last_hb_s > self._hb_max_age_s and not self._fault_detail:
+                self._fault_detail = D_HB_AGE
             if self._fault_detail:
                 self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
+                bus.send(self._sync_msg)
                 self.detail = self._fault_detail
                 return FAULT_ACTUATOR
             lim = self._limit_a
@@ -310,27 +392,68 @@ class Amplifier:
                 current_a = -lim
             if controlword != f.CW_ENABLE_OPERATION:
                 current_a = 0.0
-            self._send_rpdo(bus, controlword, int(round(current_a * 1e6)))
+            target = int(round(current_a * self._target_per_a))
+            if target > self._target_max:
+                target = self._target_max
+            elif target < -self._target_max:
+                target = -self._target_max
+            self._send_rpdo(bus, controlword, target)
+            bus.send(self._sync_msg)
+            if self._master_hb_every:
+                self._master_hb_count += 1
+                if self._master_hb_count >= self._master_hb_every:
+                    self._master_hb_count = 0
+                    bus.send(self._master_hb_msg)
             self._awaiting = True
-            deadline = perf() + self._deadline_s
-            while True:
-                msg = bus.recv(0.0)
-                if msg is not None:
-                    self._handle(msg)
-                    if not self._awaiting:
-                        break
-                elif perf() >= deadline:
-                    break
-            if self._awaiting and not self._accept_late:
-                self._awaiting = False
-                self._misses += 1
-                self.missed_tpdo += 1
-                if self._misses > self._tolerance and not self._fault_detail:
-                    self._fault_detail = D_NO_TPDO
+            self.tpdo_done = False
+            self.deadline = now + self._deadline_s
         except Exception:  # noqa: BLE001 - a bus error is a fault, not an exception in the tick
             self.detail = D_BUS
             return FAULT_ACTUATOR
+        return FAULT_NONE
+
+    def poll(self) -> None:
+        """Take in what has arrived (recv(timeout=0)); sets tpdo_done on this SYNC's TPDO1."""
+        bus = self._bus
+        if bus is None or self.tpdo_done:
+            return
+        try:
+            msg = bus.recv(0.0)
+            while msg is not None:
+                self._handle(msg)
+                if not self._awaiting:
+                    self.tpdo_done = True
+                    return
+                msg = bus.recv(0.0)
+        except Exception:  # noqa: BLE001
+            self._fault_detail = self._fault_detail or D_BUS
+            self.tpdo_done = True
+
+    def _miss(self) -> None:
+        self._misses += 1
+        self.missed_tpdo += 1
+        if self._misses > self._tolerance and not self._fault_detail:
+            self._fault_detail = D_NO_TPDO
+
+    def finish(self) -> int:
+        """Tick, second half (after poll() until tpdo_done or the deadline)."""
+        if self._awaiting and not self._accept_late:
+            self._awaiting = False
+            self._miss()
+        self.tpdo_done = True
         if self._fault_detail:
             self.detail = self._fault_detail
             return FAULT_ACTUATOR
         return FAULT_NONE
+
+    def exchange(self, controlword: int, current_a: float) -> int:
+        """One tick on its own (no overlap): send_cycle, poll until the deadline, finish."""
+        code = self.send_cycle(controlword, current_a)
+        if code != FAULT_NONE:
+            return code
+        perf = time.perf_counter
+        poll = self.poll
+        deadline = self.deadline
+        while not self.tpdo_done and perf() < deadline:
+            poll()
+        return self.finish()

@@ -4,10 +4,18 @@ VCM amplifier (current i of eq. 1) behind hal.interfaces.Axis.
 `make_hw_axis(section)` takes the `[hw]` table of a deployment config (schema in
 drivers.config). Start-up runs before the loop and raises HalError naming the device;
 `read()`/`write()` are tick-safe and report problems through `fault_code`.
+
+The tick overlaps the two devices' round trips: `read()` triggers the interferometer,
+sends RPDO1 (the current written in the previous tick) and SYNC, then collects the
+frame and the TPDO1 with one select() on both. The drive applies the current at that
+SYNC, i.e. at the sampling instant of the next period: eq. 3's one-period delay
+(u(k) computed from y(k) acts from t = (k+1) T). `write()` only stores the command.
 """
 
 from __future__ import annotations
 
+import select
+import time
 from typing import Any
 
 from hal.errors import FAULT_NONE, HalError
@@ -16,6 +24,8 @@ from drivers import cia402_framing as f
 from drivers.amplifier import Amplifier
 from drivers.config import HwConfig, hw_config
 from drivers.interferometer import Interferometer
+
+_VIRTUAL_POLL_S = 20e-6     # a bus without a descriptor (python-can virtual): poll this often
 
 
 class HwAxis(Axis):
@@ -28,14 +38,20 @@ class HwAxis(Axis):
         self.cfg = cfg
         self.interferometer = Interferometer(cfg.interferometer)
         self.amplifier = Amplifier(cfg.amplifier, bus_factory=bus_factory)
+        self._pending_a = 0.0        # written in tick k, sent at the SYNC of tick k+1 (eq. 3)
+        self._rl: list[int] = []
+        self._rl_ifm: list[int] = []
+        self._rl_can: list[int] = []
+        self._none: tuple = ()
+        self._can_fd = -1
 
     # -- lifecycle -----------------------------------------------------------------------
     def _configure(self) -> None:
         cfg = self.cfg
-        budget_s = cfg.interferometer.frame_timeout_s + cfg.amplifier.tpdo_deadline_s
-        if budget_s >= self.period_s:
+        wait_s = max(cfg.interferometer.frame_timeout_s, cfg.amplifier.tpdo_deadline_s)
+        if wait_s >= self.period_s:
             raise HalError(
-                f"interferometer frame_timeout_s + amplifier tpdo_deadline_s = {budget_s * 1e6:.0f} us "
+                f"interferometer frame_timeout_s / amplifier tpdo_deadline_s = {wait_s * 1e6:.0f} us "
                 f"leaves nothing of the {self.period_s * 1e6:.0f} us period", code="config", device=self.name)
         ifm, amp = self.interferometer, self.amplifier
         try:
@@ -45,21 +61,29 @@ class HwAxis(Axis):
                 ifm.zero()
             ifm.check_status()
             amp.open()
-            amp.start()
+            amp.configure(self.period_s)
         except BaseException:
             amp.close()
             ifm.close()
             raise
+        self._pending_a = 0.0
+        self._can_fd = amp.fd
+        self._rl = [ifm._fd, amp.fd] if amp.fd >= 0 else [ifm._fd]
+        self._rl_ifm = [ifm._fd]
+        self._rl_can = [amp.fd] if amp.fd >= 0 else []
 
     def _enable(self) -> None:
+        self._pending_a = 0.0
         self.interferometer.resync()
         self.amplifier.enable_sequence()
 
     def _disable(self) -> None:
+        self._pending_a = 0.0
         self.amplifier.disable()
 
     def _reset(self) -> bool:
         ifm, amp = self.interferometer, self.amplifier
+        self._pending_a = 0.0
         try:
             ifm.resync()
             ifm.check_status()
@@ -80,32 +104,65 @@ class HwAxis(Axis):
 
     # -- hot path --------------------------------------------------------------------------------
     def read(self) -> float:
-        """Trigger the interferometer, return the position [m]. Tick-safe. On a timeout,
-        bad frame or beam loss: fault_code FAULT_SENSOR / FAULT_BEAM and the last good
-        position (a tolerated single bad frame also returns the last good position)."""
-        ifm = self.interferometer
-        if self.state == UNCONFIGURED:
+        """One device exchange, both round trips overlapped: trigger the interferometer,
+        RPDO1 (last written current, or zero + shutdown unless active) + SYNC, then the
+        frame and the TPDO1. Returns the position [m]. Tick-safe. A timeout, bad frame or
+        beam loss -> FAULT_SENSOR / FAULT_BEAM (and the last good position); EMCY, a fault
+        statusword, a lost operational state or heartbeat, a missing TPDO1 -> FAULT_ACTUATOR."""
+        ifm, amp = self.interferometer, self.amplifier
+        state = self.state
+        if state == UNCONFIGURED:
             return ifm.position_m
-        code = ifm.sample()
-        if code != FAULT_NONE:
-            self.set_fault(code, ifm.detail)
+        ifm.trigger()
+        if state == ACTIVE:
+            acode = amp.send_cycle(f.CW_ENABLE_OPERATION, self._pending_a)
+        else:
+            acode = amp.send_cycle(f.CW_SHUTDOWN, 0.0)
+        perf = time.perf_counter
+        sel = select.select
+        rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
+        can_fd = self._can_fd
+        while True:
+            # wait for whichever is still pending, up to the later of their deadlines
+            now = perf()
+            wait = -1.0
+            if not ifm.done:
+                wait = ifm.deadline - now
+            if not amp.tpdo_done:
+                w = amp.deadline - now
+                if w > wait:
+                    wait = w
+                if can_fd < 0:
+                    amp.poll()
+                    if wait > _VIRTUAL_POLL_S:
+                        wait = _VIRTUAL_POLL_S
+            if wait <= 0.0:
+                break
+            if ifm.done:
+                r, _, _ = sel(rl_can, none, none, wait)
+            elif amp.tpdo_done:
+                r, _, _ = sel(rl_ifm, none, none, wait)
+            else:
+                r, _, _ = sel(rl, none, none, wait)
+            for fd in r:
+                if fd == can_fd:
+                    amp.poll()
+                else:
+                    ifm.receive()
+        icode = ifm.finish()
+        if acode == FAULT_NONE:
+            acode = amp.finish()
+        if icode != FAULT_NONE:
+            self.set_fault(icode, ifm.detail)
+        if acode != FAULT_NONE:
+            self.set_fault(acode, amp.detail)
+            amp.disable()
         return ifm.position_m
 
     def write(self, current_a: float) -> None:
-        """Send this tick's current [A] and check the drive's answer. Tick-safe. Unless
-        active: zero current and controlword shutdown. EMCY, a fault statusword, a lost
-        operational state or a missing TPDO1 -> FAULT_ACTUATOR."""
-        state = self.state
-        if state == UNCONFIGURED:
-            return
-        amp = self.amplifier
-        if state == ACTIVE:
-            code = amp.exchange(f.CW_ENABLE_OPERATION, current_a)
-        else:
-            code = amp.exchange(f.CW_SHUTDOWN, 0.0)
-        if code != FAULT_NONE:
-            self.set_fault(code, amp.detail)
-            amp.disable()
+        """Store this tick's current [A]: it goes out with the next read()'s SYNC (eq. 3's
+        one-period delay). Tick-safe. Unless active: zero."""
+        self._pending_a = current_a if self.state == ACTIVE else 0.0
 
     # -- diagnostics (not tick-safe) ----------------------------------------------------------------
     def describe(self) -> dict[str, Any]:
@@ -114,7 +171,8 @@ class HwAxis(Axis):
             "interferometer": ifm.device, "identity": ifm.identity, "m_per_count": ifm.m_per_count,
             "bad_frames": ifm.bad_frames, "late_frames": ifm.late_frames,
             "amplifier": amp.device, "statusword": amp.statusword, "nmt_state": amp.nmt_state,
-            "last_emcy": amp.last_emcy_code, "missed_tpdo": amp.missed_tpdo,
+            "last_emcy": amp.last_emcy_code, "emcy_warnings": amp.warnings, "missed_tpdo": amp.missed_tpdo,
+            "drive": None if amp.report is None else amp.report.lines(),
         }
 
 

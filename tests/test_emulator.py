@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 import sys
 import time
@@ -21,7 +22,7 @@ from sim_backend.emulator import Emulator, EmulatorConfig, EmulatorControl
 from sim_backend.params import StageParams
 
 ROOT = Path(__file__).resolve().parents[1]
-PERIOD_S = 0.2          # nominal period handed to configure(): leaves room for generous timeouts
+PERIOD_S = 0.1          # nominal period handed to configure(): leaves room for generous timeouts
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +35,7 @@ def fast_gil_switch():
 
 @pytest.fixture
 def emu():
-    cfg = EmulatorConfig(pty_link="", can_port=0, control_port=0, rpdo_timeout_s=0.25, heartbeat_period_s=0.05)
+    cfg = EmulatorConfig(pty_link="", can_port=0, control_port=0, boot_delay_s=0.05)
     e = Emulator(cfg, StageParams()).start()
     yield e
     e.close()
@@ -42,7 +43,10 @@ def emu():
 
 def hw_section(pty_path, can_port, **amp):
     a = {"interface": "socketcand", "host": "127.0.0.1", "port": can_port, "channel": "can0",
-         "tpdo_deadline_s": 0.05, "step_timeout_s": 2.0, "heartbeat_timeout_s": 2.0}
+         "tpdo_deadline_s": 0.05, "step_timeout_s": 2.0, "heartbeat_producer_s": 0.05, "heartbeat_max_age_s": 2.0,
+         "watchdog_timeout_s": 0.25, "sdo_timeout_s": 1.0,
+         "rpdo1_mapping": ["0x6040", "0x2071"], "tpdo1_mapping": ["0x6041", "0x2078"],
+         "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6}
     a.update(amp)
     return {"interferometer": {"port": pty_path, "frame_timeout_s": 0.05, "startup_timeout_s": 2.0},
             "amplifier": a}
@@ -157,7 +161,7 @@ def test_drive_that_stops_answering_is_an_actuator_fault(emu, axis):
 def test_rpdo_timeout_trips_the_drive_watchdog(emu, axis):
     axis.enable()
     run_ticks(axis, 0.5, 3)
-    time.sleep(0.6)                          # > rpdo_timeout_s = 0.25: the host "hung"
+    time.sleep(0.6)                          # > watchdog_timeout_s = 0.25 (0x1400:5): the host "hung"
     assert emu.status()["drive_state"] == "fault"
     assert emu.status()["applied_current_a"] == 0.0
     run_ticks(axis, 0.5, 2)
@@ -168,7 +172,15 @@ def test_rpdo_timeout_trips_the_drive_watchdog(emu, axis):
 def test_over_current_command_trips_the_drive(emu):
     ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port, current_limit_a=20.0))
     ax.configure(PERIOD_S)
+    # the driver clamps to the drive's own limit (0x6073 = 1000 per mille of 6 A) ...
+    assert ax.amplifier.report.current_limit_a == pytest.approx(6.0)
+    ax.close()
+    with emu._lock:                          # ... so let the drive allow 12 A (0x6072/0x6073 = 2000 per mille)
+        emu.drive.values[(0x6072, 0)] = emu.drive.values[(0x6073, 0)] = 2000
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port, current_limit_a=20.0))
+    ax.configure(PERIOD_S)
     try:
+        assert ax.amplifier.report.current_limit_a == pytest.approx(12.0)
         ax.enable()
         run_ticks(ax, 8.0, 3)                # beyond overcurrent_trip_a = 6.5 A
         assert ax.fault_code == FAULT_ACTUATOR
@@ -244,8 +256,9 @@ def test_socketcand_codec_matches_python_can():
     msg = can.Message(arbitration_id=0x201, data=bytes([0x0F, 0x00, 0x40, 0x42, 0x0F, 0x00]), is_extended_id=False)
     ascii_send = sc.convert_can_message_to_ascii_message(msg)          # what python-can sends us
     assert parse_send(ascii_send.strip("<> ")) == (0x201, bytes(msg.data))
-    out = format_frame(0x181, f.pack_tpdo1(0x0237, 1_000_000, 123), 12.5).decode()
+    tpdo = struct.pack("<Hih", 0x0237, 1_000_000, 123)
+    out = format_frame(0x181, tpdo, 12.5).decode()
     assert out == "< frame 181 12.500000 370240420F007B00 >"
     back = sc.convert_ascii_message_to_can_message(out)                 # what python-can reads from us
     assert back.arbitration_id == 0x181 and not back.is_extended_id
-    assert f.unpack_tpdo1(back.data) == (0x0237, 1_000_000, 123)
+    assert bytes(back.data) == tpdo
