@@ -52,6 +52,10 @@ def bus_fd(bus: Any) -> int:
     return -1
 
 
+def _socketcand_socket(bus: Any) -> Any:
+    return getattr(bus, "_SocketCanDaemonBus__socket", None)
+
+
 class Amplifier:
     """One CiA 402 drive. Tick calls: `send_cycle(controlword, current_a)`, then `poll()`
     until `tpdo_done` or the deadline, then `finish()`; `exchange()` does all three."""
@@ -73,6 +77,8 @@ class Amplifier:
         self.emcy_id = f.EMCY_BASE + self.node
         self.hb_id = f.HEARTBEAT_BASE + self.node
         self._rpdo_msg = None
+        self._tcp = None
+        self._sync_ascii = b""
         self._sync_msg = None
         self._master_hb_msg = None
         self._master_hb_every = 0        # ticks between master heartbeats (0 = none)
@@ -115,7 +121,9 @@ class Amplifier:
 
         cfg = self.cfg
         kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
-        if filtered:
+        if filtered and cfg.interface == "socketcan":
+            # kernel filters only: python-can's software filtering makes recv(timeout=0)
+            # return None on a filtered-out frame while more wait in its buffer
             kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
                                      for i in (self.tpdo_id, self.emcy_id, self.hb_id)]
         if cfg.interface == "socketcand":
@@ -150,6 +158,9 @@ class Amplifier:
         self._build(rep, period_s)
         self._bus = self._open_bus(True)
         self.fd = bus_fd(self._bus)
+        # socketcand: RPDO1 and SYNC in one TCP write (one loopback wake-up of the server
+        # instead of two, ~50 us on this VM); python-can's own ASCII encoder, its socket
+        self._tcp = _socketcand_socket(self._bus) if self.cfg.interface == "socketcand" else None
         self._last_hb_s = time.perf_counter()
         self.nmt_state = rep.nmt_state
         self.statusword = rep.statusword
@@ -171,6 +182,10 @@ class Amplifier:
         self._limit_a = rep.current_limit_a
         self._rpdo_msg = can.Message(arbitration_id=self.rpdo_id, data=bytearray(self._rpdo_st.size), is_extended_id=False)
         self._sync_msg = can.Message(arbitration_id=f.SYNC_ID, data=bytearray(0), is_extended_id=False)
+        if self.cfg.interface == "socketcand":
+            from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+            self._to_ascii = convert_can_message_to_ascii_message
+            self._sync_ascii = convert_can_message_to_ascii_message(self._sync_msg).encode("ascii")
         if self.cfg.watchdog == "heartbeat_consumer":
             self._master_hb_msg = can.Message(arbitration_id=f.HEARTBEAT_BASE + self.cfg.master_node_id,
                                               data=bytearray((f.HB_OPERATIONAL,)), is_extended_id=False)
@@ -397,8 +412,14 @@ class Amplifier:
                 target = self._target_max
             elif target < -self._target_max:
                 target = -self._target_max
-            self._send_rpdo(bus, controlword, target)
-            bus.send(self._sync_msg)
+            tcp = self._tcp
+            if tcp is not None:
+                msg = self._rpdo_msg
+                self._rpdo_st.pack_into(msg.data, 0, controlword, target)
+                tcp.sendall(self._to_ascii(msg).encode("ascii") + self._sync_ascii)
+            else:
+                self._send_rpdo(bus, controlword, target)
+                bus.send(self._sync_msg)
             if self._master_hb_every:
                 self._master_hb_count += 1
                 if self._master_hb_count >= self._master_hb_every:

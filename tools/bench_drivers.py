@@ -1,9 +1,16 @@
 """Benchmark of the `hw` drivers' own cost per tick against the 400 us period of the
 paper's 2.5 kHz loop: interferometer trigger + frame over the emulator's pty and the
-RPDO1/TPDO1 exchange over its socketcand transport, with the emulator in its own
-process (`nctf emulate`). Prints median / p99 / max per part.
+RPDO1 + SYNC -> TPDO1 exchange over its socketcand transport, with the emulator in its
+own process (`nctf emulate`). Two ways of running the same drivers, measured in the
+same invocation in alternating blocks (so both see the same machine noise):
 
-    python -m tools.bench_drivers --ticks 3000      (or `nctf bench drivers`, when wired)
+  sequential   ("before") Interferometer.sample(), then Amplifier.exchange()
+  overlapped   ("after")  HwAxis.read() + write(): trigger, RPDO1 + SYNC, then one
+               select() on both devices (drivers/axis.py)
+
+Prints median / p99 / max per part and the ratios.
+
+    nctf bench drivers --ticks 3000      (python -m tools.bench_drivers)
 """
 
 from __future__ import annotations
@@ -34,8 +41,14 @@ def _pct(sorted_s: list[float], q: float) -> float:
     return sorted_s[min(len(sorted_s) - 1, int(q * len(sorted_s)))]
 
 
-def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | None = None) -> dict:
+def _stats(arr: list[float]) -> dict[str, float]:
+    arr = sorted(arr)
+    return {"median_s": _pct(arr, 0.5), "p99_s": _pct(arr, 0.99), "max_s": arr[-1]}
+
+
+def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | None = None, block: int = 250) -> dict:
     """Run the emulator as a subprocess and the drivers here; returns the figures [s]."""
+    from drivers import cia402_framing as f
     from drivers.axis import make_hw_axis
 
     tmp = tempfile.mkdtemp(prefix="nctf-bench-")
@@ -49,31 +62,55 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         if not line:
             raise RuntimeError(f"nctf emulate did not start: {proc.stderr.read()}")
         ready = json.loads(line)
-        # generous timeouts: we measure the true latency, not the deadline
+        # generous timeouts: we measure the true latency, not the deadline; the mapping of
+        # config/hw-emulated.toml (vendor int32 current objects)
         axis = make_hw_axis({
             "interferometer": {"port": link, "frame_timeout_s": 5e-3},
             "amplifier": {"interface": "socketcand", "host": "127.0.0.1", "port": ready["can_port"],
-                          "channel": ready["channel"], "tpdo_deadline_s": 5e-3},
+                          "channel": ready["channel"], "tpdo_deadline_s": 5e-3, "step_timeout_s": 0.5,
+                          "rpdo1_mapping": ["0x6040", "0x2071"], "tpdo1_mapping": ["0x6041", "0x2078"],
+                          "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6, "watchdog_timeout_s": 0.1,
+                          "heartbeat_max_age_s": 2.0, "sdo_timeout_s": 0.5},
         })
-        axis.configure(0.02)      # the budget check only; the loop below is paced at period_s
+        axis.configure(0.02)      # nominal period for the timeout checks; the loop below is paced at period_s
         axis.enable()
-        read_s: list[float] = []
-        write_s: list[float] = []
+        ifm, amp = axis.interferometer, axis.amplifier
+        times: dict[str, list[float]] = {"seq_read": [], "seq_write": [], "seq_total": [], "ovl_total": []}
         perf = time.perf_counter
         t_next = perf()
         warm = 200
-        for k in range(warm + ticks):
+        k = 0
+        n_seq = n_ovl = 0
+        while n_seq < ticks or n_ovl < ticks:
+            sequential = (k // block) % 2 == 0
+            if sequential and n_seq >= ticks or not sequential and n_ovl >= ticks:
+                k += block - k % block
+                continue
             t_next += period_s
             t0 = perf()
-            axis.read()
-            t1 = perf()
-            axis.write(0.0)
-            t2 = perf()
+            if sequential:
+                c1 = ifm.sample()
+                t1 = perf()
+                c2 = amp.exchange(f.CW_ENABLE_OPERATION, 0.0)
+                t2 = perf()
+                if c1 or c2:
+                    raise RuntimeError(f"fault during the benchmark: {ifm.detail} {amp.detail}")
+            else:
+                axis.read()
+                axis.write(0.0)
+                t2 = perf()
+                if axis.fault_code:
+                    raise RuntimeError(f"fault during the benchmark: {axis.fault_detail}")
             if k >= warm:
-                read_s.append(t1 - t0)
-                write_s.append(t2 - t1)
-            if axis.fault_code:
-                raise RuntimeError(f"fault during the benchmark: {axis.fault_detail}")
+                if sequential:
+                    times["seq_read"].append(t1 - t0)
+                    times["seq_write"].append(t2 - t1)
+                    times["seq_total"].append(t2 - t0)
+                    n_seq += 1
+                else:
+                    times["ovl_total"].append(t2 - t0)
+                    n_ovl += 1
+            k += 1
             rest = t_next - perf()
             if rest > 0:
                 time.sleep(rest)
@@ -87,14 +124,14 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
             proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    total = sorted(r + w for r, w in zip(read_s, write_s))
-    read_s.sort()
-    write_s.sort()
-    out = {"ticks": ticks, "period_s": period_s, "budget_s": BUDGET_S, "late_frames": info["late_frames"],
+    out = {"ticks": ticks, "period_s": period_s, "budget_s": BUDGET_S, "block": block,
+           "late_frames": info["late_frames"], "missed_tpdo": info["missed_tpdo"],
            "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cpu, Python {platform.python_version()}"}
-    for name, arr in (("read", read_s), ("write", write_s), ("total", total)):
-        out[name] = {"median_s": _pct(arr, 0.5), "p99_s": _pct(arr, 0.99), "max_s": arr[-1]}
-    out["over_budget"] = sum(1 for t in total if t > BUDGET_S)
+    for name, arr in times.items():
+        out[name] = _stats(arr)
+        out[name + "_over_budget"] = sum(1 for t in arr if t > BUDGET_S)
+    out["ratio_median"] = out["ovl_total"]["median_s"] / out["seq_total"]["median_s"]
+    out["ratio_p99"] = out["ovl_total"]["p99_s"] / out["seq_total"]["p99_s"]
     return out
 
 
@@ -106,17 +143,24 @@ def run(args: argparse.Namespace) -> int:
             sched = f"SCHED_FIFO {args.rt_priority}"
         except OSError as exc:
             sched = f"SCHED_FIFO refused ({exc})"
+    load0 = os.getloadavg()[0]
     res = bench(args.ticks, args.period_us * 1e-6, args.config)
     res["scheduling"] = sched
-    print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks at "
-          f"{res['period_s'] * 1e6:.0f} us, driver process: {sched}, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'part':<44}{'median us':>10}{'p99 us':>10}{'max us':>10}")
-    labels = {"read": "read(): trigger + frame over the pty", "write": "write(): RPDO1 + TPDO1 over socketcand",
-              "total": "driver cost per tick"}
+    res["load_average"] = (load0, os.getloadavg()[0])
+    print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks per way at "
+          f"{res['period_s'] * 1e6:.0f} us in alternating blocks of {res['block']}, driver process: {sched}, "
+          f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
+    print(f"{'part':<58}{'median us':>10}{'p99 us':>10}{'max us':>10}{'> budget':>10}")
+    labels = {"seq_read": "before: read = trigger + frame over the pty",
+              "seq_write": "before: write = RPDO1 + SYNC -> TPDO1 over socketcand",
+              "seq_total": "before: driver cost per tick (sequential)",
+              "ovl_total": "after: driver cost per tick (overlapped)"}
     for key, label in labels.items():
         r = res[key]
-        print(f"{label:<44}{r['median_s'] * 1e6:>10.0f}{r['p99_s'] * 1e6:>10.0f}{r['max_s'] * 1e6:>10.0f}")
-    print(f"budget {res['budget_s'] * 1e6:.0f} us; ticks over budget: {res['over_budget']} of {res['ticks']}")
+        print(f"{label:<58}{r['median_s'] * 1e6:>10.0f}{r['p99_s'] * 1e6:>10.0f}{r['max_s'] * 1e6:>10.0f}"
+              f"{res[key + '_over_budget']:>10}")
+    print(f"after / before: median {res['ratio_median']:.2f}, p99 {res['ratio_p99']:.2f}; budget "
+          f"{res['budget_s'] * 1e6:.0f} us; late frames {res['late_frames']}, missed TPDO1 {res['missed_tpdo']}")
     if args.json:
         print(json.dumps(res))
     return 0
