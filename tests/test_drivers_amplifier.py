@@ -1,115 +1,215 @@
-"""Amplifier driver against python-can's virtual bus with a scripted CiA 402 drive:
-the enable sequence, the cyclic exchange (units, clamp), EMCY, a fault statusword, a
-missing TPDO1; after any fault the drive must only ever receive zero current with a
-non-enabling controlword. Also HwAxis end to end over pty + virtual bus."""
+"""The amplifier driver against a CiA 402 drive built here on `canopen.LocalNode` (not the
+project's emulator): canopen's object dictionary, SDO server, NMT slave and heartbeat
+producer, with a minimal 402 state machine, SYNC-latched RPDO1 and a TPDO1 per SYNC
+written in this file from CiA 301/402 (the mapping is whatever the driver wrote by SDO).
+
+Start-up, enable, a current round trip through the standard 0x6071/0x6078 scaling, a
+wrong mapping refused naming the object, a drive in the wrong mode refused, 0x1017 = 0
+at power-on accepted, EMCY warnings vs faults, heartbeat age, bus load; after any fault
+the drive must only receive zero current with a non-enabling controlword. In-process on
+python-can's virtual bus, and with the drive in another process over socketcand."""
 
 from __future__ import annotations
 
 import itertools
+import json
+import struct
+import subprocess
 import sys
 import threading
+import time
+from pathlib import Path
 
-import can
+import canopen
 import pytest
+from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictionary
+from canopen.objectdictionary import datatypes as dt
+from canopen.sdo import SdoAbortedError
 
 from drivers import cia402_framing as f
-from drivers.amplifier import Amplifier
-from drivers.axis import make_hw_axis
+from drivers.amplifier import D_HB_AGE, Amplifier
 from drivers.config import AmplifierConfig
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
-from hal.interfaces import ACTIVE, FAULT, INACTIVE
 
-try:
-    from tests.test_drivers_interferometer import ScriptedBoard
-except ImportError:   # tests/ is not a package: pytest puts it on sys.path
-    from test_drivers_interferometer import ScriptedBoard
-
+ROOT = Path(__file__).resolve().parents[1]
 _channels = itertools.count()
+RATED_MA = 3000            # 0x6075: 3 A rated -> 3 mA per unit of 0x6071 / 0x6078
+MAX_CURRENT_PM = 1500      # 0x6073: 4.5 A
 
 
-@pytest.fixture(autouse=True)
-def fast_gil_switch():
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)   # the scripted drive thread answers sooner
-    yield
-    sys.setswitchinterval(old)
+def _var(index, sub, name, dtype, access, default, pdo=False):
+    v = ODVariable(name, index, sub)
+    v.data_type, v.access_type, v.default, v.pdo_mappable = dtype, access, default, pdo
+    return v
 
 
-class ScriptedDrive(threading.Thread):
-    """A CiA 402 node on a virtual bus. Records every RPDO1 (controlword, uA).
-    Knobs: heartbeat, refuse_enable, start_in_fault, fault_after (n RPDO1 in operation
-    enabled, then EMCY + fault statusword), emcy (send EMCY with the fault), mute_after
-    (stop answering TPDO1 after n RPDO1 in operation enabled)."""
+def _record(index, name, subs, array=False):
+    r = (ODArray if array else ODRecord)(name, index)
+    for s, (n, t, a, d) in enumerate(subs):
+        r.add_member(_var(index, s, n, t, a, d))
+    return r
 
-    def __init__(self, channel, node=1, heartbeat=True, refuse_enable=False, start_in_fault=False,
-                 fault_after=None, emcy=True, mute_after=None):
-        super().__init__(daemon=True)
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.node = node
-        self.heartbeat = heartbeat
-        self.refuse_enable = refuse_enable
-        self.fault_after = fault_after
-        self.emcy = emcy
-        self.mute_after = mute_after
-        self.sw = 0x0208 if start_in_fault else 0x0240
-        self.nmt = []
-        self.rpdos = []            # (controlword, uA)
-        self.enabled_rpdos = 0
-        self.stop_flag = False
-        self.fault_index = None    # index in self.rpdos where the drive went to fault
 
-    def send(self, cob, data):
-        self.bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+def build_od(node_id: int, mappable_target: bool = True) -> ObjectDictionary:
+    """The objects a CiA 402 torque drive has, power-on values as most drives ship them
+    (0x1017 = 0: no heartbeat; mode 0)."""
+    U8, U16, U32, I8, I16 = dt.UNSIGNED8, dt.UNSIGNED16, dt.UNSIGNED32, dt.INTEGER8, dt.INTEGER16
+    od = ObjectDictionary()
+    for v in (_var(0x1000, 0, "Device type", U32, "ro", 0x00020192), _var(0x1001, 0, "Error register", U8, "ro", 0),
+              _var(0x1005, 0, "COB-ID SYNC", U32, "rw", 0x80), _var(0x1006, 0, "Cycle period", U32, "rw", 0),
+              _var(0x1017, 0, "Producer heartbeat time", U16, "rw", 0),
+              _var(0x6007, 0, "Abort connection option code", I16, "rw", 0),
+              _var(0x603F, 0, "Error code", U16, "ro", 0),
+              _var(0x6040, 0, "Controlword", U16, "rw", 0, True), _var(0x6041, 0, "Statusword", U16, "ro", 0x0250, True),
+              _var(0x6060, 0, "Modes of operation", I8, "rw", 0), _var(0x6061, 0, "Modes display", I8, "ro", 0),
+              _var(0x6071, 0, "Target torque", I16, "rw", 0, mappable_target),
+              _var(0x6072, 0, "Max torque", U16, "rw", 2000), _var(0x6073, 0, "Max current", U16, "rw", MAX_CURRENT_PM),
+              _var(0x6075, 0, "Motor rated current", U32, "rw", RATED_MA),
+              _var(0x6076, 0, "Motor rated torque", U32, "rw", 18360),
+              _var(0x6077, 0, "Torque actual", I16, "ro", 0, True), _var(0x6078, 0, "Current actual", I16, "ro", 0, True),
+              _var(0x6502, 0, "Supported drive modes", U32, "ro", 0x208)):
+        od.add_object(v)
+    od.add_object(_record(0x1016, "Consumer heartbeat time", [("n", U8, "ro", 1), ("t1", U32, "rw", 0)], array=True))
+    od.add_object(_record(0x1018, "Identity", [("n", U8, "ro", 4), ("Vendor-ID", U32, "ro", 0x000000FB),
+                                               ("Product", U32, "ro", 0x1234), ("Revision", U32, "ro", 7),
+                                               ("Serial", U32, "ro", 42)]))
+    for comm, mp, cob, n in ((0x1400, 0x1600, 0x200, 5), (0x1800, 0x1A00, 0x180, 5)):
+        od.add_object(_record(comm, f"PDO comm 0x{comm:X}", [("n", U8, "ro", n), ("COB-ID", U32, "rw", cob + node_id),
+                                                            ("Type", U8, "rw", 255), ("Inhibit", U16, "rw", 0),
+                                                            ("Reserved", U8, "rw", 0), ("Event timer", U16, "rw", 0)]))
+        od.add_object(_record(mp, f"PDO map 0x{mp:X}", [("n", U8, "rw", 0)] + [(f"e{k}", U32, "rw", 0) for k in range(1, 9)]))
+    return od
 
-    def run(self):
-        import time
-        state = f.HB_PRE_OPERATIONAL
-        next_hb = 0.0
-        while not self.stop_flag:
-            if self.heartbeat and time.monotonic() >= next_hb:
-                self.send(f.HEARTBEAT_BASE + self.node, bytes([state]))
-                next_hb = time.monotonic() + 0.05
-            msg = self.bus.recv(timeout=0.02)
-            if msg is None:
-                continue
-            if msg.arbitration_id == f.NMT_ID:
-                self.nmt.append(bytes(msg.data))
-                if msg.data[0] == f.NMT_START:
-                    state = f.HB_OPERATIONAL
-                continue
-            if msg.arbitration_id != f.RPDO1_BASE + self.node:
-                continue
-            cw, ua = f.unpack_rpdo1(msg.data)
-            self.rpdos.append((cw, ua))
-            fault = self.sw & 0x4F == 0x08
-            was_enabled = self.sw & 0x6F == 0x27
-            if not fault and not self.refuse_enable:
-                if cw & 0x0F == 0x06:
-                    self.sw = 0x0231
-                elif cw & 0x0F == 0x07 and self.sw & 0x6F in (0x21, 0x27):
-                    self.sw = 0x0233
-                elif cw & 0x0F == 0x0F and self.sw & 0x6F in (0x23, 0x27):
-                    self.sw = 0x0237
-            elif fault and cw & 0x80:
-                self.sw = 0x0240
-            applied = ua if self.sw & 0x6F == 0x27 else 0
-            if self.sw & 0x6F == 0x27 and was_enabled:
-                self.enabled_rpdos += 1
-                if self.fault_after is not None and self.enabled_rpdos > self.fault_after:
-                    self.sw = 0x0208
-                    applied = 0
-                    self.fault_index = len(self.rpdos)
-                    self.fault_after = None
-                    if self.emcy:
-                        self.send(f.EMCY_BASE + self.node, f.pack_emcy(f.EMCY_OVER_TEMPERATURE, 0x09))
-                if self.mute_after is not None and self.enabled_rpdos > self.mute_after:
-                    continue
-            self.send(f.TPDO1_BASE + self.node, f.pack_tpdo1(self.sw, applied, 123))
 
-    def close(self):
-        self.stop_flag = True
-        self.join(timeout=2)
-        self.bus.shutdown()
+class LocalDrive:
+    """A CiA 402 drive on canopen.LocalNode. Knobs: mode_refused (0x6061 stays 4),
+    remap_to (0x1600:2 reads back this entry), refuse_target_mapping (0x6071 not
+    mappable), mute_after (no TPDO1 after n SYNCs in operation enabled), fault_after
+    (EMCY 0x4310 + fault after n SYNCs in operation enabled), remote (bit 9)."""
+
+    def __init__(self, bus_kwargs: dict, node_id: int = 1, mode_refused: bool = False, remap_to: int | None = None,
+                 refuse_target_mapping: bool = False, mute_after: int | None = None, fault_after: int | None = None,
+                 remote: bool = True) -> None:
+        self.node_id = node_id
+        self.net = canopen.Network()
+        self.net.connect(**bus_kwargs)
+        self.node = canopen.LocalNode(node_id, build_od(node_id, mappable_target=not refuse_target_mapping))
+        self.net.add_node(self.node)
+        self.mode_refused, self.remap_to, self.mute_after, self.fault_after = mode_refused, remap_to, mute_after, fault_after
+        self.remote = remote
+        self.state = "SOD"
+        self.cw = 0
+        self.applied_pm = 0          # per mille of the rated current
+        self.latched: bytes | None = None
+        self.rpdos: list[tuple[int, int]] = []     # (controlword, target) applied at each SYNC
+        self.syncs_enabled = 0
+        self.lock = threading.Lock()
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self.net.subscribe(0x80, self._on_sync)
+        self.net.subscribe(0x200 + node_id, self._on_rpdo)
+        self.node.nmt.state = "INITIALISING"          # boot-up message
+        self.node.nmt.state = "PRE-OPERATIONAL"
+
+    # -- objects ------------------------------------------------------------------------------
+    def _u(self, index, sub=0):
+        return self.node.sdo[index].raw if sub == 0 and not isinstance(self.node.object_dictionary[index], ODRecord) \
+            else self.node.sdo[index][sub].raw
+
+    def _on_read(self, index, subindex, od):
+        if index == 0x6041:
+            return self.statusword()
+        if index == 0x6061:
+            return 4 if self.mode_refused else self._u(0x6060)
+        if index in (0x6077, 0x6078):
+            return self.applied_pm
+        if index == 0x1600 and subindex == 2 and self.remap_to is not None:
+            return self.remap_to
+        return None
+
+    def _on_write(self, index, subindex, od, data):
+        if index in (0x1600, 0x1A00) and subindex > 0:
+            entry = struct.unpack("<I", data)[0]
+            obj = entry >> 16
+            if obj and (obj not in self.node.object_dictionary or not self.node.object_dictionary[obj].pdo_mappable):
+                raise SdoAbortedError(0x06040041)            # object cannot be mapped to the PDO
+        if index == 0x6040:
+            self._controlword(struct.unpack("<H", data)[0])
+
+    def statusword(self) -> int:
+        sw = {"SOD": 0x0250, "RTSO": 0x0231, "SO": 0x0233, "OE": 0x0237, "FAULT": 0x0218}[self.state]
+        return sw if self.remote else sw & ~0x0200
+
+    def _controlword(self, cw: int) -> None:
+        prev, self.cw = self.cw, cw
+        st = self.state
+        if st == "FAULT":
+            if cw & 0x80 and not prev & 0x80:
+                self.state = "SOD"
+        elif cw & 0x02 == 0 or cw & 0x04 == 0:
+            self.state = "SOD"
+        elif cw & 0x0F == 0x06:
+            self.state = "RTSO"
+        elif cw & 0x0F == 0x07 and st in ("RTSO", "OE"):
+            self.state = "SO"
+        elif cw & 0x0F == 0x0F and st == "SO":
+            self.state = "OE"
+
+    def _entries(self, mapping):
+        out = []
+        for k in range(1, self._u(mapping, 0) + 1):
+            e = self._u(mapping, k)
+            i, bits = e >> 16, e & 0xFF
+            signed = i not in (0x6040, 0x6041)
+            out.append((i, {8: "b", 16: "h", 32: "i"}[bits] if signed else {8: "B", 16: "H", 32: "I"}[bits]))
+        return out
+
+    # -- PDO / SYNC (CiA 301 7.2.2: sync RPDO latched, applied at SYNC; TPDO type 1 sampled at SYNC) ----
+    def _on_rpdo(self, can_id, data, timestamp):
+        if self.node.nmt.state != "OPERATIONAL" or self._u(0x1400, 1) & (1 << 31):
+            return
+        ent = self._entries(0x1600)
+        if len(data) != struct.calcsize("<" + "".join(c for _, c in ent)):
+            self.node.emcy.send(0x8210, 0x11)
+            return
+        with self.lock:
+            self.latched = bytes(data)
+
+    def _on_sync(self, can_id, data, timestamp):
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        with self.lock:
+            latched, self.latched = self.latched, None
+            if latched is not None:
+                ent = self._entries(0x1600)
+                vals = struct.unpack("<" + "".join(c for _, c in ent), latched)
+                cw, target = 0, 0
+                for (i, _), v in zip(ent, vals):
+                    if i == 0x6040:
+                        cw = v
+                    elif i == 0x6071:
+                        target = v
+                self._controlword(cw)
+                self.rpdos.append((cw, target))
+                mode_ok = self._u(0x6060) == 10 and not self.mode_refused
+                self.applied_pm = max(-MAX_CURRENT_PM, min(MAX_CURRENT_PM, target)) if self.state == "OE" and mode_ok else 0
+            if self.state == "OE":
+                self.syncs_enabled += 1
+                if self.fault_after is not None and self.syncs_enabled > self.fault_after:
+                    self.state, self.applied_pm, self.fault_after = "FAULT", 0, None
+                    self.node.emcy.send(0x4310, 0x09)
+                if self.mute_after is not None and self.syncs_enabled > self.mute_after:
+                    return
+            if self._u(0x1800, 1) & (1 << 31) or self._u(0x1800, 2) != 1:
+                return
+            ent = self._entries(0x1A00)
+            vals = [self._on_read(i, 0, None) if i in (0x6041, 0x6077, 0x6078) else self._u(i) for i, _ in ent]
+            payload = struct.pack("<" + "".join(c for _, c in ent), *vals)
+        self.net.send_message(self._u(0x1800, 1) & 0x7FF, payload)
+
+    def close(self) -> None:
+        self.node.nmt.stop_heartbeat()
+        self.net.disconnect()
 
 
 @pytest.fixture
@@ -117,9 +217,8 @@ def drive_factory():
     made = []
 
     def make(**kw):
-        ch = f"nctf-test-{next(_channels)}"
-        d = ScriptedDrive(ch, **kw)
-        d.start()
+        ch = f"nctf-402-{next(_channels)}"
+        d = LocalDrive({"interface": "virtual", "channel": ch}, **kw)
         made.append(d)
         return d, ch
 
@@ -129,96 +228,196 @@ def drive_factory():
 
 
 def amp_cfg(channel, **kw):
-    base = dict(interface="virtual", channel=channel, tpdo_deadline_s=0.2, step_timeout_s=1.0, heartbeat_timeout_s=1.0)
+    base = dict(interface="virtual", channel=channel, tpdo_deadline_s=0.2, step_timeout_s=1.0, sdo_timeout_s=1.0,
+                watchdog_timeout_s=0.5, heartbeat_producer_s=0.05, heartbeat_max_age_s=2.0)
     base.update(kw)
     return AmplifierConfig(**base)
 
 
-def started(channel, **kw):
+PERIOD_S = 0.1      # nominal: the watchdog check needs 2 periods < watchdog_timeout_s
+
+
+def configured(channel, **kw):
     amp = Amplifier(amp_cfg(channel, **kw))
-    amp.open()
-    amp.start()
+    amp.configure(PERIOD_S)
     return amp
 
 
-def wait_for(cond, timeout_s=5.0):
-    import time
+def wait_for(cond, timeout_s=5.0, what="the drive"):
     end = time.monotonic() + timeout_s
     while not cond():
-        assert time.monotonic() < end, "timed out waiting for the scripted drive"
-        time.sleep(0.005)
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.002)
 
 
 def after_fault_frames_are_safe(rpdos):
     assert rpdos, "the driver must keep sending (zero current) after a fault"
-    for cw, ua in rpdos:
-        assert ua == 0, f"current {ua} uA sent to a faulted drive"
+    for cw, target in rpdos:
+        assert target == 0, f"target {target} sent to a faulted drive"
         assert cw & 0x0F != 0x0F, f"controlword 0x{cw:02X} would enable a faulted drive"
 
 
-def test_enable_sequence_and_cyclic_current_in_microamps(drive_factory):
+# -- start-up ------------------------------------------------------------------------------------------------
+def test_start_up_writes_and_checks_everything_and_accepts_0x1017_zero(drive_factory):
     drive, ch = drive_factory()
-    amp = started(ch)
+    assert drive.node.sdo[0x1017].raw == 0                      # power-on: no heartbeat at all
+    threads0 = {t.ident for t in threading.enumerate()}
+    amp = configured(ch, vendor_id=0xFB, product_code=0x1234)
     try:
-        assert drive.nmt[0] == bytes([f.NMT_START, 1])
+        sdo = drive.node.sdo
+        assert sdo[0x6060].raw == 10                                  # cyclic synchronous torque
+        assert [sdo[0x1600][k].raw for k in range(0, 3)] == [2, 0x60400010, 0x60710010]
+        assert [sdo[0x1A00][k].raw for k in range(0, 4)] == [3, 0x60410010, 0x60780010, 0x60770010]
+        assert sdo[0x1400][1].raw == 0x201 and sdo[0x1400][2].raw == 1 and sdo[0x1800][2].raw == 1
+        assert sdo[0x1400][5].raw == 500                              # RPDO event timer = watchdog 0.5 s
+        assert sdo[0x6007].raw == 1
+        assert sdo[0x1006].raw == 100_000                             # the loop period in us
+        assert sdo[0x1017].raw == 50
+        assert drive.node.nmt.state == "OPERATIONAL"
+        rep = amp.report
+        assert rep.target_a_per_lsb == pytest.approx(3e-3) and rep.current_limit_a == pytest.approx(4.5)
+        assert rep.vendor_id == 0xFB and rep.serial_number == 42
+        assert "bus load" in "\n".join(rep.lines())
+        # the driver's canopen network is gone: no thread of its own (Notifier) is left for the loop
+        left = [t.name for t in threading.enumerate() if t.ident not in threads0 and t.is_alive()
+                and "Cyclic" not in t.name and "send" not in t.name.lower()]
+        assert not left, left
+    finally:
+        amp.close()
+
+
+def test_enable_and_current_round_trip_through_the_0x6071_0x6078_scaling(drive_factory):
+    drive, ch = drive_factory()
+    amp = configured(ch)
+    try:
         amp.enable_sequence()
+        assert drive.state == "OE"
         cws = [cw for cw, _ in drive.rpdos]
-        # shutdown -> switch on -> enable operation, each once the previous was acknowledged
         dedup = [c for k, c in enumerate(cws) if k == 0 or cws[k - 1] != c]
         assert dedup == [f.CW_SHUTDOWN, f.CW_SWITCH_ON, f.CW_ENABLE_OPERATION]
-        assert all(ua == 0 for _, ua in drive.rpdos)
         n0 = len(drive.rpdos)
-        for current_a in (1.5, -0.25, 100.0, -100.0, 1e-6):
-            assert amp.exchange(f.CW_ENABLE_OPERATION, current_a) == FAULT_NONE
-        assert drive.rpdos[n0:] == [(0x0F, 1_500_000), (0x0F, -250_000), (0x0F, 6_000_000),
-                                    (0x0F, -6_000_000), (0x0F, 1)]
-        assert amp.actual_current_a == pytest.approx(1e-6)
-        assert amp.coil_voltage_v == pytest.approx(1.23)
+        got = []
+        for current_a in (1.5, -0.25, 0.1, 100.0, -100.0):
+            assert amp.exchange(f.CW_ENABLE_OPERATION, current_a) == FAULT_NONE, amp.detail
+            got.append(amp.actual_current_a)
+        # per mille of 3 A: 1.5 A = 500; 0.1 A = 33 (3 mA resolution); clamped to 0x6073 = 4.5 A
+        assert drive.rpdos[n0:] == [(0x0F, 500), (0x0F, -83), (0x0F, 33), (0x0F, 1500), (0x0F, -1500)]
+        assert got == pytest.approx([1.5, -0.249, 0.099, 4.5, -4.5])
         assert f.sw_operation_enabled(amp.statusword)
     finally:
         amp.close()
 
 
-def test_emcy_and_fault_statusword_fault_the_axis_and_only_zero_follows(drive_factory):
+def test_wrong_mapping_read_back_is_refused_naming_the_object(drive_factory):
+    drive, ch = drive_factory(remap_to=0x60770010)     # the drive keeps 0x6077 where 0x6071 was written
+    amp = Amplifier(amp_cfg(ch))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    msg = str(exc.value)
+    assert "0x1600:02" in msg and "0x60710010" in msg and "0x60770010" in msg, msg
+    assert drive.state in ("SOD", "RTSO") and drive.node.nmt.state != "OPERATIONAL"   # left disabled
+    amp.close()
+
+
+def test_unmappable_target_is_refused_naming_the_object(drive_factory):
+    drive, ch = drive_factory(refuse_target_mapping=True)
+    amp = Amplifier(amp_cfg(ch))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    msg = str(exc.value)
+    assert "0x6071" in msg and "0x06040041" in msg, msg
+    amp.close()
+
+
+def test_vendor_object_the_drive_lacks_is_refused(drive_factory):
+    drive, ch = drive_factory()
+    amp = Amplifier(amp_cfg(ch, rpdo1_mapping=("0x6040", "0x2071"), target_a_per_lsb=1e-6))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    assert "0x2071" in str(exc.value) and "0x06020000" in str(exc.value)
+    amp.close()
+
+
+def test_drive_in_the_wrong_mode_is_refused(drive_factory):
+    drive, ch = drive_factory(mode_refused=True)
+    amp = Amplifier(amp_cfg(ch))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    msg = str(exc.value)
+    assert "0x6061" in msg and "expected 10" in msg and "read 4" in msg, msg
+    amp.close()
+
+
+def test_identity_mismatch_is_refused(drive_factory):
+    drive, ch = drive_factory()
+    amp = Amplifier(amp_cfg(ch, vendor_id=0x9A))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    assert "0x1018:01" in str(exc.value) and "154" in str(exc.value) and "251" in str(exc.value)
+    amp.close()
+
+
+def test_drive_without_remote_bit_is_refused(drive_factory):
+    drive, ch = drive_factory(remote=False)
+    amp = Amplifier(amp_cfg(ch))
+    with pytest.raises(HalError) as exc:
+        amp.configure(PERIOD_S)
+    assert "bit 9" in str(exc.value) and "0x6041" in str(exc.value)
+    amp.close()
+
+
+def test_bus_load_above_the_limit_is_refused_with_the_numbers(drive_factory):
+    drive, ch = drive_factory()
+    amp = Amplifier(amp_cfg(ch, bitrate=125_000, max_bus_load=0.5))
+    with pytest.raises(HalError) as exc:
+        amp.configure(2e-3)            # 2 ms at 125 kbit/s: 263 bits + heartbeats = 2.1 ms > 1 ms
+    msg = str(exc.value)
+    assert "bus load" in msg and "125000 bit/s" in msg and "50 %" in msg and "TPDO1 (6 bytes, 115 bits)" in msg, msg
+    amp.close()
+
+
+# -- the tick ----------------------------------------------------------------------------------------------------
+def test_emcy_fault_and_fault_statusword_then_only_zero_follows(drive_factory):
     drive, ch = drive_factory(fault_after=3)
-    amp = started(ch)
+    amp = configured(ch)
     try:
         amp.enable_sequence()
-        codes = [amp.exchange(f.CW_ENABLE_OPERATION, 2.0) for _ in range(4)]
-        assert codes[:3] == [FAULT_NONE] * 3
-        assert codes[3] == FAULT_ACTUATOR
-        assert amp.last_emcy_code == f.EMCY_OVER_TEMPERATURE
+        codes = [amp.exchange(f.CW_ENABLE_OPERATION, 1.0) for _ in range(6)]
+        # the SYNC that enabled it counts as its first in operation enabled
+        assert FAULT_ACTUATOR in codes and codes[:2] == [FAULT_NONE] * 2
+        assert amp.last_emcy_code == 0x4310
         n = len(drive.rpdos)
-        # the loop keeps calling with the law's current; the driver must send zeros
         for _ in range(5):
-            assert amp.exchange(f.CW_ENABLE_OPERATION, 2.0) == FAULT_ACTUATOR
-        amp.disable()
-        wait_for(lambda: len(drive.rpdos) >= n + 6)
+            assert amp.exchange(f.CW_ENABLE_OPERATION, 1.0) == FAULT_ACTUATOR
+        wait_for(lambda: len(drive.rpdos) >= n + 5)
         after_fault_frames_are_safe(drive.rpdos[n:])
+        assert amp.fault_reset() is True and drive.state in ("SOD", "RTSO")
     finally:
         amp.close()
 
 
-def test_fault_statusword_without_emcy_is_a_fault(drive_factory):
-    drive, ch = drive_factory(fault_after=1, emcy=False)
-    amp = started(ch)
+def test_emcy_warning_is_not_a_fault(drive_factory):
+    drive, ch = drive_factory()
+    amp = configured(ch)
     try:
         amp.enable_sequence()
-        assert amp.exchange(f.CW_ENABLE_OPERATION, 0.5) == FAULT_NONE
-        assert amp.exchange(f.CW_ENABLE_OPERATION, 0.5) == FAULT_ACTUATOR
-        assert "fault" in amp.detail
+        drive.node.emcy.send(f.EMCY_ERROR_PASSIVE, 0x10)          # 0x8120: error passive = warning
+        wait_for(lambda: amp.exchange(f.CW_ENABLE_OPERATION, 0.5) == FAULT_NONE and amp.warnings == 1, what="EMCY")
+        assert amp.last_warning_code == 0x8120 and amp.last_emcy_code == -1
+        drive.node.emcy.send(f.EMCY_OVER_CURRENT, 0x03)
+        wait_for(lambda: amp.exchange(f.CW_ENABLE_OPERATION, 0.5) == FAULT_ACTUATOR, what="the EMCY fault")
+        assert amp.last_emcy_code == 0x2310
     finally:
         amp.close()
 
 
 def test_missing_tpdo1_is_a_fault(drive_factory):
     drive, ch = drive_factory(mute_after=2)
-    amp = started(ch, tpdo_deadline_s=0.05)
+    amp = configured(ch, tpdo_deadline_s=0.05)
     try:
         amp.enable_sequence()
-        assert [amp.exchange(f.CW_ENABLE_OPERATION, 1.0) for _ in range(2)] == [FAULT_NONE] * 2
-        assert amp.exchange(f.CW_ENABLE_OPERATION, 1.0) == FAULT_ACTUATOR
-        assert "TPDO1" in amp.detail
+        codes = [amp.exchange(f.CW_ENABLE_OPERATION, 1.0) for _ in range(4)]
+        assert codes[-1] == FAULT_ACTUATOR and "TPDO1" in amp.detail
         n = len(drive.rpdos)
         for _ in range(3):
             amp.exchange(f.CW_ENABLE_OPERATION, 1.0)
@@ -228,70 +427,33 @@ def test_missing_tpdo1_is_a_fault(drive_factory):
         amp.close()
 
 
-def test_missing_tpdo1_tolerance(drive_factory):
-    drive, ch = drive_factory(mute_after=1)
-    amp = started(ch, tpdo_deadline_s=0.02, tpdo_miss_tolerance=2)
+def test_stale_heartbeat_is_an_actuator_fault(drive_factory):
+    drive, ch = drive_factory()
+    amp = configured(ch, heartbeat_max_age_s=0.2)
     try:
         amp.enable_sequence()
-        codes = [amp.exchange(f.CW_ENABLE_OPERATION, 1.0) for _ in range(4)]
-        assert codes == [FAULT_NONE, FAULT_NONE, FAULT_NONE, FAULT_ACTUATOR]
+        assert amp.exchange(f.CW_ENABLE_OPERATION, 0.2) == FAULT_NONE
+        drive.node.nmt.stop_heartbeat()
+        wait_for(lambda: amp.exchange(f.CW_ENABLE_OPERATION, 0.2) == FAULT_ACTUATOR, what="the heartbeat age fault")
+        assert amp.detail == D_HB_AGE
+        wait_for(lambda: drive.rpdos[-1] == (f.CW_SHUTDOWN, 0), what="zero current + shutdown")
     finally:
         amp.close()
 
 
-def test_late_tpdo1_accepted_before_the_next_write_then_a_missing_one_faults(drive_factory):
-    # the stage-PC policy: wait 0 s in the tick, check the answer at the next write()
-    drive, ch = drive_factory(mute_after=2)
-    amp = started(ch, tpdo_deadline_s=0.0, tpdo_accept_late=True)
+def test_heartbeat_consumer_watchdog_is_configured_and_fed(drive_factory):
+    drive, ch = drive_factory()
+    amp = configured(ch, watchdog="heartbeat_consumer", master_node_id=0x7E, master_heartbeat_s=0.1,
+                     watchdog_timeout_s=0.5)
     try:
+        assert drive.node.sdo[0x1016][1].raw == (0x7E << 16) | 500 and drive.node.sdo[0x1400][5].raw == 0
+        seen = []
+        drive.net.subscribe(0x77E, lambda cid, data, ts: seen.append(bytes(data)))
         amp.enable_sequence()
-        codes = []
-        for _ in range(4):
-            codes.append(amp.exchange(f.CW_ENABLE_OPERATION, 0.1))
-            n = len(drive.rpdos)
-            wait_for(lambda: len(drive.rpdos) >= n)
-            import time
-            time.sleep(0.05)           # the answer (if any) arrives between the ticks
-        # ticks 1, 2 answered late (fine); tick 3 never answered -> fault seen at tick 4
-        assert codes == [FAULT_NONE, FAULT_NONE, FAULT_NONE, FAULT_ACTUATOR]
-        assert "TPDO1" in amp.detail
-        assert drive.rpdos[-1] == (f.CW_SHUTDOWN, 0)     # tick 4 sent zero, not 0.1 A
-    finally:
-        amp.close()
-
-
-def test_drive_in_fault_at_start_up_is_refused_with_its_statusword(drive_factory):
-    drive, ch = drive_factory(start_in_fault=True)
-    amp = Amplifier(amp_cfg(ch))
-    amp.open()
-    try:
-        with pytest.raises(HalError) as exc:
-            amp.start()
-        msg = str(exc.value)
-        assert "0x0208" in msg and "fault" in msg and ch in msg
-    finally:
-        amp.close()
-
-
-def test_no_heartbeat_names_the_node_and_channel(drive_factory):
-    drive, ch = drive_factory(heartbeat=False)
-    amp = Amplifier(amp_cfg(ch, heartbeat_timeout_s=0.2))
-    amp.open()
-    try:
-        with pytest.raises(HalError) as exc:
-            amp.start()
-        assert "heartbeat" in str(exc.value) and "node 1" in str(exc.value) and ch in str(exc.value)
-    finally:
-        amp.close()
-
-
-def test_drive_that_will_not_enable_is_reported(drive_factory):
-    drive, ch = drive_factory(refuse_enable=True)
-    amp = started(ch, step_timeout_s=0.2)
-    try:
-        with pytest.raises(HalError) as exc:
-            amp.enable_sequence()
-        assert "0x06" in str(exc.value) and "switch on disabled" in str(exc.value)
+        for _ in range(2):                     # period 0.1 s, heartbeat every 0.1 s: one per tick
+            assert amp.exchange(f.CW_ENABLE_OPERATION, 0.0) == FAULT_NONE
+        wait_for(lambda: len(seen) >= 2, what="the master heartbeat")
+        assert seen[0] == bytes((f.HB_OPERATIONAL,))
     finally:
         amp.close()
 
@@ -303,61 +465,63 @@ def test_socketcand_without_server_is_a_clear_error():
     assert "127.0.0.1:1" in str(exc.value) and "socketcand" in str(exc.value)
 
 
-# -- HwAxis over pty + virtual bus --------------------------------------------------------------
-@pytest.fixture
-def hw(drive_factory):
-    drive, ch = drive_factory(fault_after=5)
-    board = ScriptedBoard([("good", k) for k in range(100)])
-    board.start()
-    axis = make_hw_axis({
-        "interferometer": {"port": board.path, "frame_timeout_s": 0.1, "startup_timeout_s": 1.0},
-        "amplifier": {"interface": "virtual", "channel": ch, "tpdo_deadline_s": 0.2, "step_timeout_s": 1.0,
-                      "heartbeat_timeout_s": 1.0},
-    })
-    yield axis, drive, board
-    axis.close()
-    board.close()
-
-
-def test_hw_axis_lifecycle_and_fault_latch(hw):
-    axis, drive, board = hw
-    axis.configure(period_s=1.0)
-    assert axis.state == INACTIVE
-    axis.write(3.0)                      # inactive: zero current, shutdown
-    assert drive.rpdos[-1] == (f.CW_SHUTDOWN, 0)
-    axis.enable()
-    assert axis.state == ACTIVE
-    positions = []
-    for _ in range(5):
-        positions.append(axis.read())
-        axis.write(0.75)
-        assert axis.fault_code == 0, axis.fault_detail
-    assert positions == pytest.approx([k * 632.9914e-9 / 512 for k in range(5)])
-    assert drive.rpdos[-1] == (0x0F, 750_000)
-    axis.read()
-    axis.write(0.75)                     # the drive faults on this one (EMCY over-temperature)
-    assert axis.state == FAULT and axis.fault_code == FAULT_ACTUATOR
-    n = len(drive.rpdos)
-    for _ in range(4):
-        axis.read()
-        axis.write(0.75)
-    axis.disable()
-    wait_for(lambda: len(drive.rpdos) >= n + 5)
-    after_fault_frames_are_safe(drive.rpdos[n:])
-    assert axis.reset() is True          # the scripted drive clears on a fault reset
-    assert axis.state == INACTIVE
-    assert any(cw & 0x80 for cw, _ in drive.rpdos[n:])
-
-
-def test_hw_axis_budget_check(hw):
-    axis, _, _ = hw
-    with pytest.raises(HalError) as exc:
-        axis.configure(period_s=400e-6)  # 0.1 s + 0.2 s of timeouts cannot fit
-    assert "period" in str(exc.value)
-
-
 def test_hw_config_is_strict():
+    from drivers.axis import make_hw_axis
     from hal.errors import ConfigError
     with pytest.raises(ConfigError) as exc:
         make_hw_axis({"amplifier": {"node": 2}})
     assert "node" in str(exc.value) and "node_id" in str(exc.value)
+
+
+# -- the same drive in another process, over socketcand ------------------------------------------------------------
+DRIVE_SCRIPT = r"""
+import sys, time, json
+sys.path.insert(0, {tests!r})
+from test_drivers_amplifier import LocalDrive
+d = LocalDrive({{"interface": "socketcand", "host": "127.0.0.1", "port": {port}, "channel": "can0"}}, node_id=2)
+print("ready", flush=True)
+for line in sys.stdin:
+    if line.strip() == "state":
+        print(json.dumps({{"state": d.state, "rpdos": d.rpdos[-3:], "mode": d.node.sdo[0x6060].raw}}), flush=True)
+    else:
+        break
+d.close()
+"""
+
+
+def test_driver_against_the_localnode_drive_in_another_process_over_socketcand(tmp_path):
+    emu = subprocess.Popen([sys.executable, "-m", "tools.cli", "emulate", "--can-port", "0", "--control-port", "0",
+                            "--pty-link", ""], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    drive = None
+    try:
+        ready = json.loads(emu.stdout.readline())           # the emulator here is only the socketcand bus
+        port = ready["can_port"]
+        drive = subprocess.Popen([sys.executable, "-c", DRIVE_SCRIPT.format(tests=str(ROOT / "tests"), port=port)],
+                                 cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
+        assert drive.stdout.readline().strip() == "ready", drive.stderr.read()
+        amp = Amplifier(AmplifierConfig(interface="socketcand", host="127.0.0.1", port=port, node_id=2,
+                                        tpdo_deadline_s=0.2, step_timeout_s=2.0, sdo_timeout_s=1.0,
+                                        watchdog_timeout_s=0.5, heartbeat_producer_s=0.05, heartbeat_max_age_s=2.0))
+        amp.configure(PERIOD_S)
+        try:
+            amp.enable_sequence()
+            assert amp.exchange(f.CW_ENABLE_OPERATION, 0.6) == FAULT_NONE, amp.detail
+            assert amp.exchange(f.CW_ENABLE_OPERATION, 0.6) == FAULT_NONE, amp.detail
+            assert amp.actual_current_a == pytest.approx(0.6)
+            drive.stdin.write("state\n")
+            drive.stdin.flush()
+            st = json.loads(drive.stdout.readline())
+            assert st["state"] == "OE" and st["mode"] == 10 and st["rpdos"][-1] == [0x0F, 200]
+        finally:
+            amp.close()
+    finally:
+        if drive is not None:
+            try:
+                drive.stdin.write("quit\n")
+                drive.stdin.flush()
+            except OSError:
+                pass
+            drive.wait(10)
+        emu.terminate()
+        emu.communicate(timeout=10)
