@@ -610,3 +610,59 @@ class CanopenDrive:
 
 def _clamp16(v: int) -> int:
     return max(-32768, min(32767, int(v)))
+
+
+class DriveOnBus:
+    """The emulated drive alone on a python-can bus (e.g. `virtual`), run by a thread:
+    for tests of the node itself against another CANopen implementation in-process. The
+    plant is the friction stage of eq. 1, advanced to each event."""
+
+    def __init__(self, bus: Any, node_id: int = 1, eds_path: str | None = None, boot_delay_s: float = 0.05) -> None:
+        import threading
+        import time as _time
+
+        from sim_backend.devices import Faults
+        from sim_backend.params import StageParams
+        from sim_backend.plant import FrictionStage
+
+        self.bus = bus
+        self.params = StageParams()
+        self.plant = FrictionStage(self.params, 400e-6)
+        self.faults = Faults()
+        self._t_last = _time.monotonic()
+        self._clock = _time.monotonic
+        self.lock = threading.RLock()
+        eds = eds_path or str(__import__("pathlib").Path(__file__).resolve().parents[1] / "config" / "eds" / "nctf-emu-vcm.eds")
+        self.drive = CanopenDrive(self.plant, self.faults, node_id, self.params, eds, self._sync, self._emit,
+                                  boot_delay_s=boot_delay_s)
+        self._running = True
+        self.drive.power_on(self._clock())
+        self._thread = threading.Thread(target=self._run, name="nctf-drive-on-bus", daemon=True)
+        self._thread.start()
+
+    def _sync(self, now: float) -> None:
+        dt = now - self._t_last
+        if dt > 0.0:
+            self.plant.advance(min(dt, 1.0))
+            self._t_last = now
+
+    def _emit(self, cob: int, data: bytes, delay_s: float) -> None:
+        import can
+        self.bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+
+    def _run(self) -> None:
+        while self._running:
+            now = self._clock()
+            with self.lock:
+                timeout = max(0.0, min(self.drive.next_event_s() - now, 0.01))
+            msg = self.bus.recv(timeout=timeout)
+            with self.lock:
+                now = self._clock()
+                if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                    self.drive.on_frame(msg.arbitration_id, bytes(msg.data), now)
+                self.drive.on_time(now)
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
