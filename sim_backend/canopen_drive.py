@@ -85,6 +85,7 @@ class _SdoNode:
             raise SdoAbortedError(ABORT_READ_ONLY)
         if obj.data_type in odmod.NUMBER_TYPES and 8 * len(data) != len(obj):
             raise SdoAbortedError(ABORT_LENGTH)
+        self._drive.sdo_downloads += 1
         self._drive.write_value(obj, obj.decode_raw(bytes(data)))
 
 
@@ -151,6 +152,8 @@ class CanopenDrive:
         self.last_rpdo_cw: int | None = None
         self.last_rpdo_target_a: float | None = None
         self.bootups = 0
+        self.sdo_downloads = 0
+        self.nmt_commands = 0
         # timers (INF = not armed)
         self.boot_due_s = INF
         self.next_heartbeat_s = INF
@@ -470,6 +473,7 @@ class CanopenDrive:
             self._on_rpdo(data, now)
 
     def _nmt(self, cmd: int, now: float) -> None:
+        self.nmt_commands += 1
         if cmd == f.NMT_START:
             self.nmt_state = f.HB_OPERATIONAL
         elif cmd in (f.NMT_STOP, f.NMT_PRE_OPERATIONAL):

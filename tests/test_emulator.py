@@ -262,3 +262,32 @@ def test_socketcand_codec_matches_python_can():
     back = sc.convert_ascii_message_to_can_message(out)                 # what python-can reads from us
     assert back.arbitration_id == 0x181 and not back.is_extended_id
     assert bytes(back.data) == tpdo
+
+
+def test_nctf_drive_inspect_reads_and_changes_nothing(emu, tmp_path):
+    """The technician's first command: identity, mode, mapping, scaling, state; no SDO
+    download, no NMT command reaches the drive."""
+    hw = tmp_path / "hw.toml"
+    hw.write_text((ROOT / "config" / "hw-emulated.toml").read_text().replace("port = 29536", f"port = {emu.can_port}"))
+    svc = tmp_path / "svc.toml"
+    svc.write_text((ROOT / "config" / "emulated.toml").read_text().replace('hw_file = "hw-emulated.toml"',
+                                                                          f'hw_file = "{hw}"'))
+    end = time.monotonic() + 5
+    while emu.status()["bootups"] < 1:          # booted: NMT pre-operational
+        assert time.monotonic() < end
+        time.sleep(0.01)
+    before = emu.status()
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc), "--json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["device_type"] == 0x00020192 and rep["vendor_id"] == 0x4E435446 and rep["serial_number"] == 1
+    assert rep["device_name"].startswith("NCTF-EMU")
+    assert [m["index"] for m in rep["rpdo1"]] == [0x6040, 0x6071] and rep["rpdo1_type"] == 255   # EDS power-on
+    assert rep["rated_current_a"] == pytest.approx(6.0) and rep["statusword"] & 0x4F == 0x40
+    after = emu.status()
+    assert after["sdo_downloads"] == before["sdo_downloads"] == 0
+    assert after["nmt_commands"] == before["nmt_commands"] and after["nmt_state"] == before["nmt_state"]
+    text = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert "identity: device type 0x00020192" in text.stdout and "RPDO1" in text.stdout, text.stderr

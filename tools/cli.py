@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("tools.record", "record telemetry from a running service to a file"),
     "plot": ("tools.plot", "plot a recorded telemetry file"),
     "emulate": ("tools.emulate", "run the emulated stage as devices (pty + CAN)"),
+    "drive": ("tools.drive", "inspect the CiA 402 drive: identity, mode, mapping, scaling, state (read-only)"),
 }
 
 

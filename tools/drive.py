@@ -1,0 +1,49 @@
+"""`nctf drive inspect`: connect to the CiA 402 drive of a deployment config and print
+its identity, mode, PDO mapping, scaling, heartbeat/watchdog settings and state. Read
+only: SDO uploads, no download, no NMT command, no PDO (the first thing a technician
+runs on a new drive; drivers.canopen_setup.inspect).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("inspect",), help="inspect: read-only report of the drive")
+    p.add_argument("--config", default="config/stage-pc.toml", help="deployment config (its [hw] amplifier table)")
+    p.add_argument("--node-id", type=int, default=None, help="override [hw.amplifier] node_id")
+    p.add_argument("--port", type=int, default=None, help="override [hw.amplifier] port (socketcand)")
+    p.add_argument("--listen-s", type=float, default=0.5, help="listen this long for a heartbeat")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.deploy_config import load
+    from drivers.amplifier import Amplifier
+    from drivers.canopen_setup import inspect
+    from hal.errors import NctfError
+
+    try:
+        from drivers.config import hw_config
+        dep = load(args.config)
+        if dep.loop.backend != "hw":
+            print(f"nctf drive inspect: {args.config}: [loop] backend is {dep.loop.backend!r}, not \"hw\"", file=sys.stderr)
+            return 2
+        cfg = hw_config(dep.hw_table, dep.hw_path).amplifier
+        over = {k: v for k, v in (("node_id", args.node_id), ("port", args.port)) if v is not None}
+        cfg = dataclasses.replace(cfg, **over)
+        amp = Amplifier(cfg)
+        amp.open()
+        rep = inspect(cfg, amp.device, amp._open_bus(False), listen_s=args.listen_s)
+    except NctfError as exc:
+        print(f"nctf drive inspect: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(dataclasses.asdict(rep), default=str))
+    else:
+        print("\n".join(rep.lines()))
+    return 0
