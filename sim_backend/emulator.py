@@ -350,8 +350,14 @@ class Emulator:
             timeout = max(0.0, min(due - now, 0.05))
             events = sel.select(timeout)
             with self._lock:
+                # the interferometer first: the driver triggers it before it sends RPDO1 +
+                # SYNC, and the frame's latency is what its short timeout watches
                 for key, _ in events:
-                    self._handle(key)
+                    if key.data == "pty":
+                        self._handle(key)
+                for key, _ in events:
+                    if key.data != "pty":
+                        self._handle(key)
                 now = time.monotonic()
                 while self._timers and self._timers[0][0] <= now:
                     _, _, fn = heapq.heappop(self._timers)
