@@ -12,6 +12,7 @@ or a missing TPDO1 are a fault; the driver never re-enables the drive by itself.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import time
@@ -71,6 +72,8 @@ class Amplifier:
         self._bus_factory = bus_factory
         self._bus = None
         self.fd = -1
+        self._rl: list[int] = []
+        self._none: tuple = ()
         self.report: DriveReport | None = None
         self.tpdo_id = f.TPDO1_BASE + self.node
         self.rpdo_id = f.RPDO1_BASE + self.node
@@ -158,6 +161,7 @@ class Amplifier:
         self._build(rep, period_s)
         self._bus = self._open_bus(True)
         self.fd = bus_fd(self._bus)
+        self._rl = [self.fd] if self.fd >= 0 else []
         # socketcand: RPDO1 and SYNC in one TCP write (one loopback wake-up of the server
         # instead of two, ~50 us on this VM); python-can's own ASCII encoder, its socket
         self._tcp = _socketcand_socket(self._bus) if self.cfg.interface == "socketcand" else None
@@ -475,6 +479,13 @@ class Amplifier:
         perf = time.perf_counter
         poll = self.poll
         deadline = self.deadline
-        while not self.tpdo_done and perf() < deadline:
+        fd = self.fd
+        poll()
+        while not self.tpdo_done:
+            wait = deadline - perf()
+            if wait <= 0.0:
+                break
+            if fd >= 0:
+                select.select(self._rl, self._none, self._none, wait)    # no busy spin
             poll()
         return self.finish()

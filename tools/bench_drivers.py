@@ -65,12 +65,13 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         # generous timeouts: we measure the true latency, not the deadline; the mapping of
         # config/hw-emulated.toml (vendor int32 current objects)
         axis = make_hw_axis({
-            "interferometer": {"port": link, "frame_timeout_s": 5e-3},
+            "interferometer": {"port": link, "frame_timeout_s": 5e-3, "bad_frame_tolerance": 100},
             "amplifier": {"interface": "socketcand", "host": "127.0.0.1", "port": ready["can_port"],
                           "channel": ready["channel"], "tpdo_deadline_s": 5e-3, "step_timeout_s": 0.5,
                           "rpdo1_mapping": ["0x6040", "0x2071"], "tpdo1_mapping": ["0x6041", "0x2078"],
                           "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6, "watchdog_timeout_s": 0.1,
-                          "heartbeat_max_age_s": 2.0, "sdo_timeout_s": 0.5},
+                          "heartbeat_max_age_s": 2.0, "sdo_timeout_s": 0.5,
+                          "tpdo_miss_tolerance": 100},
         })
         axis.configure(0.02)      # nominal period for the timeout checks; the loop below is paced at period_s
         axis.enable()
