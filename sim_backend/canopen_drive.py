@@ -123,6 +123,7 @@ class CanopenDrive:
                  sync: Callable[[float], None], emit: Callable[[int, bytes, float], None],
                  boot_delay_s: float = 0.2, overcurrent_trip_a: float = 6.5,
                  fault_reaction_s: float = 1e-3, quick_stop_s: float = 2e-3) -> None:
+        self.sync_listener = None          # called with `now` at each SYNC (the emulator's board)
         self.plant = plant
         self.faults = faults
         self.node = node_id
@@ -533,6 +534,8 @@ class CanopenDrive:
         self._apply_output(now)
 
     def _on_sync(self, now: float) -> None:
+        if self.sync_listener is not None:
+            self.sync_listener(now, self.value(0x1006) * 1e-6)   # the emulator's board (devices.py); 0x1006 = period [us]
         self.sync_count += 1
         latched, self._rpdo_latched = self._rpdo_latched, None
         if latched is not None:

@@ -82,12 +82,47 @@ class InterferometerBoard:
                     self._emit((self.identity + "\n").encode("ascii"), 0.0)
             # anything else: ignored, as the board does
 
+    #: the grid of sample instants follows the master's SYNCs within this much
+    SYNC_GRID_TOLERANCE_S = 150e-6
+
+    def note_sync(self, now: float, period_s: float) -> None:
+        """The drive heard a SYNC (the driver sends it at the trigger's instant). The
+        master sends SYNCs on a period grid; this single-threaded Python emulator hears
+        them (and the trigger) up to ~200 us late and by a varying amount, which at
+        30 mm/s would move each sample by up to ~6 um. So the board keeps the grid: the
+        instant of this SYNC is the previous one plus whole periods, unless it is more
+        than SYNC_GRID_TOLERANCE_S off (a restart, a stall: the grid starts again here);
+        a trigger served before the next SYNC is sampled at that instant (the plant's
+        position extrapolated back with its velocity), as a real board latches the count
+        at the trigger."""
+        g = getattr(self, "_grid_s", None)
+        t_sync = now
+        if g is not None and period_s > 0.0:
+            t = g + max(1, round((now - g) / period_s)) * period_s
+            if 0.0 <= now - t < self.SYNC_GRID_TOLERANCE_S:
+                t_sync = t
+        self._grid_s = t_sync
+        self._grid_period_s = period_s
+
+    def _grid_instant(self, now: float) -> float:
+        """The grid instant nearest `now` (now itself without a grid or far off it)."""
+        g = getattr(self, "_grid_s", None)
+        T = getattr(self, "_grid_period_s", 0.0)
+        if g is None or T <= 0.0:
+            return now
+        t = g + round((now - g) / T) * T
+        return t if abs(now - t) < self.SYNC_GRID_TOLERANCE_S else now
+
     def _frame(self, now: float) -> None:
         flt = self.faults
         if flt.sensor_silent:
             return
         self._sync(now)
-        count = self.plant.count() - self.zero_count
+        plant = self.plant
+        back_m = plant.velocity_m_per_s * (now - self._grid_instant(now))   # to the grid instant
+        plant.position_m -= back_m
+        count = plant.count() - self.zero_count
+        plant.position_m += back_m
         status = 0 if flt.beam_lost else ST_BEAM_OK
         if not self.referenced:
             status |= ST_NO_REF

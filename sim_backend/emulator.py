@@ -16,6 +16,7 @@ import heapq
 import json
 import os
 import pty
+import select
 import selectors
 import socket
 import threading
@@ -92,6 +93,7 @@ class Emulator:
         self.drive = CanopenDrive(plant, self.faults, cfg.node_id, params, cfg.eds or str(DEFAULT_EDS),
                                   self._sync, self._emit_can, boot_delay_s=cfg.boot_delay_s,
                                   overcurrent_trip_a=cfg.overcurrent_trip_a)
+        self.drive.sync_listener = self.board.note_sync    # the trigger's instant (devices.py)
         self.drive.power_on(time.monotonic())
         self._can_clients: list[SocketcandClient] = []
         self._ctl_clients: dict[socket.socket, str] = {}
@@ -103,6 +105,7 @@ class Emulator:
         self._master, self._slave = pty.openpty()
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
+        self._pty_rl = [self._master]
         self.pty_path = os.ttyname(self._slave)
         self.pty_link = ""
         if cfg.pty_link:
@@ -352,11 +355,18 @@ class Emulator:
             with self._lock:
                 # the interferometer first: the driver triggers it before it sends RPDO1 +
                 # SYNC, and the frame's latency is what its short timeout watches
+                pty_key = None
                 for key, _ in events:
                     if key.data == "pty":
+                        pty_key = key
                         self._handle(key)
                 for key, _ in events:
                     if key.data != "pty":
+                        if pty_key is None and select.select(self._pty_rl, (), (), 0)[0]:
+                            # the trigger was written before the CAN frames but is heard
+                            # after them: answer it first (the TPDO's deadline is longer)
+                            pty_key = sel.get_key(self._master)
+                            self._handle(pty_key)
                         self._handle(key)
                 now = time.monotonic()
                 while self._timers and self._timers[0][0] <= now:
