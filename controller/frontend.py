@@ -26,6 +26,7 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
 import zmq
 
 from controller import channel as C
@@ -181,14 +182,14 @@ class FrontEnd:
             # the costly part of a trajectory is done here, not in the core: the spline
             # (controller.trajectory) and the check that the amplifier can follow it
             pts = args["points"]
-            coeffs = spline_coefficients(pts)
-            why = self.feasibility.check_spline(coeffs[1], coeffs[2], coeffs[3], args["dt"])
+            coeffs = spline_coefficients(pts)[1:]         # c1, c2, c3 (c0 is the points)
+            why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], args["dt"])
             if why:
                 self.counters["refused"] += 1
                 self._reply(env, P.error_reply(rid, P.OUT_OF_RANGE, why))
                 return
             args["points"] = pts.astype("<f8", copy=False).tobytes()
-            args["spline"] = coeffs.tobytes()
+            args["spline"] = np.ascontiguousarray(coeffs).tobytes()
         fid = next(self._fids).to_bytes(8, "little")
         if not self.core.send_request(fid, {"cmd": req.cmd, "id": req.id, "args": args}):
             self.counters["busy"] += 1

@@ -351,12 +351,12 @@ class Service:
             self._check_jump("the first trajectory point is", float(pts[0]))
             coeffs = a.get("spline")
             if coeffs is None:                         # in-process: do the front-end's part here
-                coeffs = spline_coefficients(pts)
-                why = self.feasibility.check_spline(coeffs[1], coeffs[2], coeffs[3], a["dt"])
+                coeffs = spline_coefficients(pts)[1:]
+                why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], a["dt"])
                 if why:
                     raise P.ProtocolError(P.OUT_OF_RANGE, why)
             else:
-                coeffs = np.frombuffer(coeffs, dtype="<f8").reshape(4, -1)
+                coeffs = np.frombuffer(coeffs, dtype="<f8").reshape(3, -1)   # c1, c2, c3
             seg = Buffered(pts, a["dt"], t_next, coeffs)
             ref.set(seg)
             result = {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
@@ -657,6 +657,18 @@ def wait_for_frontend(ch: CoreChannel, timeout_s: float) -> bool:
     return False
 
 
+def _fixed_mmap_threshold(threshold_bytes: int = 128 * 1024) -> None:
+    """glibc raises its mmap threshold after a large block is freed, so the next
+    trajectories' arrays come from the heap and are never returned; with mlockall the
+    core's RSS then only grows. A fixed threshold keeps large blocks mmapped, freed
+    back to the system when a trajectory is replaced (mallopt M_MMAP_THRESHOLD = -3)."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).mallopt(-3, threshold_bytes)
+    except (OSError, AttributeError):
+        pass
+
+
 def core_main(argv: list[str] | None = None) -> int:
     """The core process (`nctf serve` starts it): the loop and its channel."""
     import argparse
@@ -678,6 +690,7 @@ def core_main(argv: list[str] | None = None) -> int:
     if os.getppid() == 1:                              # the launcher is already gone
         return 1
     cfg = deploy_config.load(args.config)
+    _fixed_mmap_threshold()
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
     ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max)
     writer = CoreLogWriter(ch, stream)

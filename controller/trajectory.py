@@ -194,7 +194,8 @@ def _darray(a) -> array:
     """float64 numbers -> array('d') at memcpy speed (its items index as plain floats)."""
     out = array("d")
     if hasattr(a, "tobytes"):
-        out.frombytes(a.astype("=f8", copy=False).tobytes())
+        import numpy as np
+        out.frombytes(memoryview(np.ascontiguousarray(a, dtype="=f8")).cast("B"))   # one copy, no bytes object
     else:
         out.extend(float(v) for v in a)
     return out
@@ -214,10 +215,12 @@ class Buffered(Segment):
         self.t0_s = float(t0_s)
         self.final_m = self.points[-1]
         self.n_last = len(self.points) - 1
-        c = spline_coefficients(points_m) if coefficients is None else coefficients
-        if len(c) != 4 or len(c[0]) != self.n_last:
-            raise ValueError(f"spline coefficients: need 4 rows of {self.n_last}, got {len(c)} x {len(c[0])}")
-        self.c0, self.c1, self.c2, self.c3 = (_darray(row) for row in c)
+        c = spline_coefficients(points_m)[1:] if coefficients is None else coefficients
+        if len(c) != 3 or len(c[0]) != self.n_last:
+            raise ValueError(f"spline coefficients: need 3 rows (c1, c2, c3) of {self.n_last}, "
+                             f"got {len(c)} x {len(c[0])}")
+        self.c0 = self.points                      # c0 of interval j is point j
+        self.c1, self.c2, self.c3 = (_darray(row) for row in c)
         self._inv_dt = 1.0 / self.dt_s
         self._inv_dt2 = self._inv_dt * self._inv_dt
 
