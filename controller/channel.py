@@ -26,7 +26,7 @@ from typing import Any
 import msgpack
 import zmq
 
-K_REQ = b"req"     # front -> core: [K_REQ, fid, msgpack {cmd, id, args}]
+K_REQ = b"req"     # front -> core: [K_REQ, fid, msgpack {cmd, id, args, blobs}, *blob frames]
 K_HB = b"hb"       # front -> core: [K_HB]            (the front-end is alive)
 K_REP = b"rep"     # core -> front: [K_REP, fid, msgpack reply, msgpack status]
 K_TLM = b"tlm"     # core -> front: [K_TLM, payload]  (protocol tlm payload, seq set by the core)
@@ -77,9 +77,11 @@ class CoreChannel:
     def readable(self) -> bool:
         return bool(self.pull.getsockopt(zmq.EVENTS) & zmq.POLLIN)
 
-    def recv(self) -> list[bytes] | None:
+    def recv(self) -> list[Any] | None:
+        """One message as zmq Frames (no copy: a trajectory's points stay in the frame
+        they arrived in; `.bytes` copies, `.buffer` does not)."""
         try:
-            return self.pull.recv_multipart(zmq.NOBLOCK)
+            return self.pull.recv_multipart(zmq.NOBLOCK, copy=False)
         except zmq.Again:
             return None
 
@@ -129,10 +131,11 @@ class FrontChannel:
         self.pull.setsockopt(zmq.LINGER, 0)
         self.pull.connect(out_ep)
 
-    def send_request(self, fid: bytes, body: dict[str, Any]) -> bool:
-        """False when the core's queue is full (the caller answers busy)."""
+    def send_request(self, fid: bytes, body: dict[str, Any], blobs: tuple[bytes, ...] = ()) -> bool:
+        """False when the core's queue is full (the caller answers busy). `blobs` ride as
+        frames of their own after the body (packed arrays, named in body["blobs"])."""
         try:
-            self.push.send_multipart((K_REQ, fid, _pack(body)), zmq.NOBLOCK)
+            self.push.send_multipart((K_REQ, fid, _pack(body), *blobs), zmq.NOBLOCK)
         except zmq.Again:
             return False
         return True

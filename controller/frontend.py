@@ -188,10 +188,15 @@ class FrontEnd:
                 self.counters["refused"] += 1
                 self._reply(env, P.error_reply(rid, P.OUT_OF_RANGE, why))
                 return
-            args["points"] = pts.astype("<f8", copy=False).tobytes()
-            args["spline"] = np.ascontiguousarray(coeffs).tobytes()
+            blobs = (np.ascontiguousarray(pts, dtype="<f8"), np.ascontiguousarray(coeffs, dtype="<f8"))
+            del args["points"]
+        else:
+            blobs = ()
         fid = next(self._fids).to_bytes(8, "little")
-        if not self.core.send_request(fid, {"cmd": req.cmd, "id": req.id, "args": args}):
+        body = {"cmd": req.cmd, "id": req.id, "args": args}
+        if blobs:
+            body["blobs"] = ["points", "spline"]
+        if not self.core.send_request(fid, body, blobs):
             self.counters["busy"] += 1
             self._reply(env, P.error_reply(rid, P.BUSY, "the core's request queue is full"))
             return

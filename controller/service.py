@@ -346,7 +346,7 @@ class Service:
         elif cmd == "trajectory":
             self._need_active(cmd)
             pts = a["points"]
-            if isinstance(pts, bytes):                 # from the front-end: packed, spline computed and checked
+            if isinstance(pts, (bytes, memoryview)):   # from the front-end: packed, spline computed and checked
                 pts = np.frombuffer(pts, dtype="<f8")
             self._check_jump("the first trajectory point is", float(pts[0]))
             coeffs = a.get("spline")
@@ -395,17 +395,20 @@ class Service:
                 self.frontend_connected = True
                 self.log.info("frontend_connected")
                 self._event("frontend_connected")
-            kind = frames[0]
-            if kind == K_HB or kind != K_REQ or len(frames) != 3:
-                continue
+            kind = frames[0].bytes
+            if kind != K_REQ or len(frames) < 3:
+                continue                                     # a heartbeat (K_HB), or not for us
             try:
-                body = P.unpack(frames[2])
-                req = P.Request(cmd=body["cmd"], id=body.get("id"), args=body.get("args") or {})
+                body = P.unpack(frames[2].bytes)
+                args = body.get("args") or {}
+                for name, frame in zip(body.get("blobs") or (), frames[3:]):
+                    args[name] = frame.buffer                # packed float64, not copied
+                req = P.Request(cmd=body["cmd"], id=body.get("id"), args=args)
             except Exception as exc:  # noqa: BLE001 - the front-end sent something broken: refuse it, carry on
                 reply = P.error_reply(None, P.INTERNAL, f"core could not read a request: {type(exc).__name__}")
             else:
                 reply = self.execute_request(req)
-            ch.send_reply(frames[1], reply, self.status())
+            ch.send_reply(frames[1].bytes, reply, self.status())
 
     def _watch_frontend(self, now_ns: int) -> None:
         """The front-end is gone (no message or heartbeat for frontend_timeout_s): the

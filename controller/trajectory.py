@@ -190,15 +190,14 @@ def clamped_spline(points_m) -> tuple:
     return tuple(tuple(row.tolist()) for row in c)
 
 
-def _darray(a) -> array:
-    """float64 numbers -> array('d') at memcpy speed (its items index as plain floats)."""
-    out = array("d")
-    if hasattr(a, "tobytes"):
+def _darray(a):
+    """float64 numbers -> something that indexes as plain floats in the tick: for a
+    numpy array (the front-end's packed points, received without a copy), a 'd'
+    memoryview of its memory, zero-copy; for a list, an array('d')."""
+    if hasattr(a, "__array_interface__"):
         import numpy as np
-        out.frombytes(memoryview(np.ascontiguousarray(a, dtype="=f8")).cast("B"))   # one copy, no bytes object
-    else:
-        out.extend(float(v) for v in a)
-    return out
+        return memoryview(np.ascontiguousarray(a, dtype="=f8")).cast("B").cast("d")
+    return array("d", (float(v) for v in a))
 
 
 class Buffered(Segment):

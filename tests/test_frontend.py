@@ -156,3 +156,36 @@ def _status_or_none(c):
         return c.status()
     except Exception:  # noqa: BLE001 - not yet answering
         return None
+
+
+def test_a_100k_point_trajectory_over_the_wire_is_played_and_refused_when_inactive(tmp_path):
+    """Packed points (Client.trajectory): refused `wrong_state` while inactive before the
+    points are looked at; accepted while active, the spline made by the front-end and
+    played by the core: the reference passes through the points."""
+    srv = Server(tmp_path)
+    try:
+        with Client(srv.command, srv.telemetry, timeout_s=20) as c:
+            pts = 5e-6 * np.sin(np.linspace(0.0, 2 * np.pi, 100_000))      # 5 um, 40 s at dt = 0.4 ms
+            try:
+                c.trajectory(pts, 4e-4)
+                raise AssertionError("accepted while inactive")
+            except Exception as exc:  # noqa: BLE001
+                assert getattr(exc, "code", "") == "wrong_state", exc
+            c.enable()
+            res = c.trajectory(pts, 4e-4)
+            assert abs(res["duration_s"] - 99_999 * 4e-4) < 1e-9
+            assert c.wait_subscribed()
+            seen = []
+            for b in c.subscribe(("tlm",), timeout_s=5):
+                seen.append(b)
+                if len(seen) >= 100:                  # 1 s of the trajectory
+                    break
+            xr = np.concatenate([b.xr for b in seen])
+            t = np.concatenate([b.t for b in seen]) - res["t0"]
+            inside = (t > 0) & (t < res["duration_s"])
+            assert inside.sum() > 1000
+            expect = np.interp(t[inside] / 4e-4, np.arange(pts.size), pts)
+            assert np.max(np.abs(xr[inside] - expect)) < 1e-9        # the spline passes through the points
+            assert c.status()["trajectory"] == "buffered"
+    finally:
+        assert srv.stop() == 0

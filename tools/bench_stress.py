@@ -39,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=8.0, help="length of each case")
     p.add_argument("--backends", default="sim,emulated", help="comma-separated: sim, emulated")
     p.add_argument("--json", default="", help="write the figures here too")
+    p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end")
 
 
 # -- the service under test -----------------------------------------------------------------------------
@@ -52,12 +53,16 @@ def _sub(pattern: str, repl: Any, text: str) -> str:
 class Stack:
     """`nctf serve` (and for `emulated`, `nctf emulate`) in a temporary directory."""
 
-    def __init__(self, backend: str, tmp: Path) -> None:
+    def __init__(self, backend: str, tmp: Path, pin: bool = False) -> None:
+        self.pin = pin
         self.backend = backend
         self.tmp = tmp
         self.log = tmp / f"serve-{backend}.log"
         self.emu: subprocess.Popen | None = None
         cfg = self._emulated_config() if backend == "emulated" else self._sim_config()
+        if pin:
+            text = _sub(r"^cpu = -?\d+", "cpu = 1", cfg.read_text())
+            cfg.write_text(_sub(r"^(overrun_fault_count = )", r"frontend_cpu = 0\n\1", text))
         self.proc = subprocess.Popen(NCTF + ["serve", "--config", str(cfg), "--command", "tcp://127.0.0.1:*",
                                              "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log)],
                                      cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -271,9 +276,9 @@ CASES = ["idle", "50 clients, full rate", "1 client, 2000 pings/s", "100k-point 
          "controller switch while holding"]
 
 
-def run_backend(backend: str, seconds: float) -> list[dict]:
+def run_backend(backend: str, seconds: float, pin: bool = False) -> list[dict]:
     tmp = Path(tempfile.mkdtemp(prefix=f"nctf-stress-{backend}-"))
-    stack = Stack(backend, tmp)
+    stack = Stack(backend, tmp, pin)
     ctx = zmq.Context()
     ctl = Ctl(ctx, stack.command)
     rows = []
@@ -307,8 +312,8 @@ def run_backend(backend: str, seconds: float) -> list[dict]:
 def run(args: argparse.Namespace) -> int:
     rows: list[dict] = []
     for b in args.backends.split(","):
-        rows += run_backend(b.strip(), args.seconds)
-    print(f"\n`nctf bench stress --seconds {args.seconds:g}` ({platform.machine()}, {os.cpu_count()} cpus, "
+        rows += run_backend(b.strip(), args.seconds, args.pin)
+    print(f"\n`nctf bench stress --seconds {args.seconds:g}{' --pin' if args.pin else ''}` ({platform.machine()}, {os.cpu_count()} cpus, "
           f"load average {os.getloadavg()[0]:.2f})\n")
     print("| backend | case | skipped periods | vs idle | overruns | state after | fault | core RSS before -> after [MB] | requests |")
     print("|---|---|---|---|---|---|---|---|---|")
