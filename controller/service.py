@@ -156,6 +156,7 @@ class Service:
         self.compute_max_s = 0.0
         self.max_stall_ticks = max(1, int(cfg.rt.max_stall_s / self.period_s))
         self.stalls = 0
+        self.wake_late_max_ns = 0     # the latest wake-up seen, before the skip [ns]
         # the channel to the front-end (None: in-process)
         self.channel = channel
         self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
@@ -199,7 +200,7 @@ class Service:
             "events_dropped": ch.dropped[b"evt"] if ch else 0,
             "status_dropped": ch.dropped[b"sta"] if ch else 0,
             "logs_dropped": ch.dropped[b"log"] if ch else 0,
-            "stalls": self.stalls, "frontend_connected": self.frontend_connected,
+            "stalls": self.stalls, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
             "frontend_losses": self.frontend_losses,
             "requests": self.requests,
             "uptime_s": time.time() - self.started_unix_s,
@@ -499,6 +500,8 @@ class Service:
             # -- critical section: overrun policy, the tick ---------------------------
             skipped = 0
             if now - deadline >= T:           # its whole period has passed: skip, do not burst
+                if now - deadline > self.wake_late_max_ns:
+                    self.wake_late_max_ns = now - deadline
                 if now - deadline > stall_ns:  # a stall, not an overrun: fault in this tick
                     self._stall(now - deadline)
                 k, skipped = schedule(k, now, t0, T)
