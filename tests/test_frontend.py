@@ -133,6 +133,9 @@ def test_the_front_end_dies_the_core_holds_a_new_front_end_takes_over(tmp_path):
             c.enable()
             c.move_to(0.1e-3, 5e-3, 0.1)
             wait_for(lambda: c.status()["trajectory_done"], 10, "the move to end")
+            # settled to well inside 100 nm (ts(100 nm) of a move is ~0.3 s; generous for a busy machine)
+            wait_for(lambda: abs(c.status()["e"]) < 20e-9, 20, "the stage to settle")
+            time.sleep(0.5)
             st0 = c.status()
             fe_pid = st0["frontend"]["pid"]
         os.kill(fe_pid, signal.SIGKILL)
