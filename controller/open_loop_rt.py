@@ -150,6 +150,7 @@ def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limit
     wait = clock.wait_until
     now_ns = clock.now_ns
     read, write = axis.read, axis.write
+    skip = getattr(axis, "skip", None)         # the sim backend's SimAxis.skip (hardware: real time passes)
     check, note_overrun, trip = sup.check, sup.note_overrun, sup.trip
     overruns = skipped = ran = 0
     late_max = 0
@@ -178,6 +179,8 @@ def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limit
                 while j < k_run and j < n:     # the drive holds the last command meanwhile
                     cmd[j] = last_i
                     j += 1
+                if skip is not None:           # a simulated stage lives through the gap too
+                    skip(k_run - k)
                 k = k_run
                 if k >= n:
                     break

@@ -106,6 +106,22 @@ def configured_sim(**params) -> SimAxis:
     return ax
 
 
+def test_a_simulated_stage_lives_through_skipped_ticks():
+    """An overrun of 20 periods mid-pulse: the sim stage moves on under the held command
+    (SimAxis.skip), so the record after the gap is the uninterrupted one's: loop time
+    and plant time stay the same time (without it the record would be shifted by 20
+    periods and the NCT built from it distorted)."""
+    pl = plan()
+    clean = run_open_loop_rt(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
+    clock = VirtualClock()
+    clock.add_lateness(40, 20.5 * PERIOD_S)
+    gap = run_open_loop_rt(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
+                           max_overrun_fraction=0.5)
+    assert gap.skipped_ticks == 20
+    after = slice(70, 2000)
+    assert np.max(np.abs(gap.x_m[after] - clean.x_m[after])) < 2e-9
+
+
 def test_skipped_ticks_are_counted_held_and_interpolated():
     pl = plan()
     clock = VirtualClock()
