@@ -84,7 +84,7 @@ class Feasibility:
         return self.refusal("sine", float(amplitude_m * w * np.cos(ph[j])), float(amplitude_m * w * w * np.sin(ph[j])))
 
     def check_spline(self, c1, c2, c3, dt_s: float) -> str | None:
-        """A buffered trajectory's spline (trajectory.clamped_spline): checked at 9 points
+        """A buffered trajectory's spline (trajectory.spline_coefficients): checked at 9 points
         of every interval (the acceleration is linear in an interval, so its extremes are
         at the ends; the speed's peak lies between)."""
         c1, c2, c3 = (np.asarray(c, dtype=float)[:, None] for c in (c1, c2, c3))

@@ -39,22 +39,6 @@ CLIENT_IDLE_S = 10.0
 PENDING_TIMEOUT_S = 5.0
 
 
-def validate_request(raw: bytes, max_bytes: int, ranges: P.Ranges, state: str) -> tuple[Any, P.Request]:
-    """bytes -> (id, validated Request), or ProtocolError. The cheap state check of a
-    trajectory comes before its points are looked at (issue 11: a refused 100,000-point
-    upload must not cost its validation)."""
-    obj = P.decode_request(raw, max_bytes)
-    rid = P.request_id(obj)
-    try:
-        if obj.get("cmd") == "trajectory" and state != "active":
-            raise P.ProtocolError(P.WRONG_STATE, f"'trajectory' needs state active, state is {state}"
-                                  + (" (reset, then enable)" if state == "fault" else " (enable first)"))
-        return rid, P.validate(obj, ranges)
-    except P.ProtocolError as exc:
-        exc.rid = rid                  # the reply echoes the id of a request that was decoded
-        raise
-
-
 class TokenBucket:
     __slots__ = ("rate", "burst", "tokens", "t_s")
 
@@ -150,7 +134,7 @@ class FrontEnd:
             return
         rid = None
         try:
-            rid, req = validate_request(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"))
+            rid, req = P.validate_raw(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"))
         except P.ProtocolError as exc:
             rid = getattr(exc, "rid", None)
             self.counters["refused"] += 1

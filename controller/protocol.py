@@ -197,6 +197,28 @@ def validate(obj: dict[str, Any], r: Ranges) -> Request:
     return Request(cmd=cmd, id=rid, args=args)
 
 
+def need_active(cmd: str, state: str) -> None:
+    """wrong_state unless the service is active (motion commands)."""
+    if state != "active":
+        raise ProtocolError(WRONG_STATE, f"{cmd!r} needs state active, state is {state}"
+                            + (" (reset, then enable)" if state == "fault" else " (enable first)"))
+
+
+def validate_raw(raw: bytes, max_bytes: int, r: Ranges, state: str) -> tuple[Any, Request]:
+    """bytes -> (id, validated Request), or ProtocolError (with `.rid`, the id to echo).
+    The cheap state check of a trajectory comes before its points are looked at (a
+    refused 100,000-point upload must not cost its validation)."""
+    obj = decode_request(raw, max_bytes)
+    rid = request_id(obj)
+    try:
+        if obj.get("cmd") == "trajectory":
+            need_active("trajectory", state)
+        return rid, validate(obj, r)
+    except ProtocolError as exc:
+        exc.rid = rid
+        raise
+
+
 def _check_ranges(cmd: str, a: dict[str, Any], r: Ranges) -> None:
     s = r.soft_travel_m
     if cmd in ("step", "move"):

@@ -238,12 +238,11 @@ class Service:
     # -- commands -----------------------------------------------------------------------------
     def handle_raw(self, raw: bytes) -> dict[str, Any]:
         """One request (bytes) -> the reply map, in-process: the front-end's decoding
-        and validation (controller.frontend.validate_request), then `execute_request`.
+        and validation (protocol.validate_raw), then `execute_request`.
         Never raises; never changes anything unless the request is valid and allowed now."""
-        from controller.frontend import validate_request
         rid = None
         try:
-            rid, req = validate_request(raw, self.cfg.zmq.max_request_bytes, self.ranges, self.state)
+            rid, req = P.validate_raw(raw, self.cfg.zmq.max_request_bytes, self.ranges, self.state)
         except P.ProtocolError as exc:
             rid = getattr(exc, "rid", None)
             self.requests += 1
@@ -276,10 +275,7 @@ class Service:
                                                   f"use move, or raise [limits] following_error_m")
 
     def _need_active(self, cmd: str) -> None:
-        st = self.state
-        if st != "active":
-            raise P.ProtocolError(P.WRONG_STATE, f"{cmd!r} needs state active, state is {st}"
-                                  + (" (reset, then enable)" if st == "fault" else " (enable first)"))
+        P.need_active(cmd, self.state)
 
     def execute(self, req: P.Request) -> dict[str, Any]:
         cmd, a = req.cmd, req.args
@@ -624,7 +620,7 @@ class Service:
 def _loggable(args: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for k, v in args.items():
-        if isinstance(v, (list, tuple, bytes)) or hasattr(v, "__len__"):
+        if not isinstance(v, str) and hasattr(v, "__len__"):          # points, spline: their size
             out[f"{k}_n"] = len(v)
         else:
             out[k] = v

@@ -184,12 +184,6 @@ def spline_coefficients(points_m) -> "np.ndarray":
     return np.ascontiguousarray(sp.c[::-1], dtype="<f8")     # sp.c[m, j]: coefficient of u^(3-m)
 
 
-def clamped_spline(points_m) -> tuple:
-    """The rows of spline_coefficients as tuples (c0, c1, c2, c3)."""
-    c = spline_coefficients(points_m)
-    return tuple(tuple(row.tolist()) for row in c)
-
-
 def _darray(a):
     """float64 numbers -> something that indexes as plain floats in the tick: for a
     numpy array (the front-end's packed points, received without a copy), a 'd'

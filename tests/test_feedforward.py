@@ -6,10 +6,7 @@ amplifier cannot drive. Physics on traces, the virtual clock throughout."""
 from __future__ import annotations
 
 import dataclasses
-import gc
 import math
-import sys
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -193,25 +190,13 @@ def test_targets_of_issue_14_at_the_default_condition(plant, law):
 
 
 def test_tick_with_feedforward_allocates_nothing_that_stays(plant):
-    from tests.test_hot_path import build
+    from tests.test_hot_path import build, tick_allocations
     loop = build("ar-cm")
     loop.set_feedforward(Feedforward(plant[1], T), True)
     for k in range(3000):
         loop.tick(k)
-    gc.collect()
-    gc.disable()
-    try:
-        blocks0 = sys.getallocatedblocks()
-        tracemalloc.start()
-        base, _ = tracemalloc.get_traced_memory()
-        for k in range(3000, 8000):
-            loop.tick(k)
-        current, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-        blocks1 = sys.getallocatedblocks()
-    finally:
-        gc.enable()
-    assert current - base < 1024 and peak - base < 4096 and blocks1 - blocks0 < 64
+    kept, transient, blocks = tick_allocations(loop, 3000, 5000)
+    assert kept < 1024 and transient < 4096 and blocks < 64
     assert loop.recorder.trace()["i_ff"].any()
 
 

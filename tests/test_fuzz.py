@@ -15,7 +15,6 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from controller import protocol as P
-from controller.frontend import validate_request
 
 try:
     from tests.service_fixtures import Harness
@@ -55,7 +54,7 @@ def fuzz_request(rng: random.Random) -> bytes:
 
 def is_valid(raw: bytes) -> bool:
     try:
-        validate_request(raw, 1 << 20, RANGES, "active")
+        P.validate_raw(raw, 1 << 20, RANGES, "active")
     except P.ProtocolError:
         return False
     return True
@@ -98,7 +97,7 @@ def test_twenty_thousand_fuzzed_requests_while_holding():
 def test_any_bytes_give_a_documented_code_or_a_valid_request(raw):
     for state in ("active", "inactive", "fault"):
         try:
-            rid, req = validate_request(raw, 1 << 20, RANGES, state)
+            rid, req = P.validate_raw(raw, 1 << 20, RANGES, state)
         except P.ProtocolError as exc:
             assert exc.code in P.ERROR_CODES and exc.code not in (P.INTERNAL, P.BUSY)
             continue
@@ -124,6 +123,6 @@ json_like = st.recursive(st.none() | st.booleans() | st.integers(-2**63, 2**64 -
 def test_any_map_gives_a_documented_code_or_a_valid_request(cmd, args):
     raw = msgpack.packb({"cmd": cmd, **args}, use_bin_type=True)
     try:
-        validate_request(raw, 1 << 20, RANGES, "active")
+        P.validate_raw(raw, 1 << 20, RANGES, "active")
     except P.ProtocolError as exc:
         assert exc.code in P.ERROR_CODES and exc.code not in (P.INTERNAL, P.BUSY)

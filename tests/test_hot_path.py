@@ -35,24 +35,31 @@ def build(law_name: str):
     return loop
 
 
+def tick_allocations(loop, k0: int, n: int) -> tuple[int, int, int]:
+    """Run ticks k0..k0+n-1 with the collector off: (bytes kept, transient peak bytes,
+    allocated blocks kept), from tracemalloc and sys.getallocatedblocks."""
+    gc.collect()
+    gc.disable()
+    try:
+        blocks0 = sys.getallocatedblocks()
+        tracemalloc.start()
+        base, _ = tracemalloc.get_traced_memory()
+        for k in range(k0, k0 + n):
+            loop.tick(k)
+        current, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        blocks1 = sys.getallocatedblocks()
+    finally:
+        gc.enable()
+    return current - base, peak - base, blocks1 - blocks0
+
+
 def test_tick_allocates_nothing_that_stays():
     for name in ("ar-cm", "pddo-b"):
         loop = build(name)
         for k in range(3000):          # warm up: every code path taken, ring wrapped
             loop.tick(k)
-        gc.collect()
-        gc.disable()
-        try:
-            blocks0 = sys.getallocatedblocks()
-            tracemalloc.start()
-            base, _ = tracemalloc.get_traced_memory()
-            for k in range(3000, 13000):
-                loop.tick(k)
-            current, peak = tracemalloc.get_traced_memory()
-            tracemalloc.stop()
-            blocks1 = sys.getallocatedblocks()
-        finally:
-            gc.enable()
-        assert current - base < 1024, f"{name}: {current - base} B kept after 10000 ticks"
-        assert peak - base < 4096, f"{name}: transient peak {peak - base} B"
-        assert blocks1 - blocks0 < 64, f"{name}: {blocks1 - blocks0} blocks kept"
+        kept, transient, blocks = tick_allocations(loop, 3000, 10000)
+        assert kept < 1024, f"{name}: {kept} B kept after 10000 ticks"
+        assert transient < 4096, f"{name}: transient peak {transient} B"
+        assert blocks < 64, f"{name}: {blocks} blocks kept"
