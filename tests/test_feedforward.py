@@ -189,6 +189,35 @@ def test_targets_of_issue_14_at_the_default_condition(plant, law):
             assert m["max_err_m"] <= pmax and m["e_rms_m"] <= prms
 
 
+def test_friction_x4_settling_loss_is_the_viscous_model_error_not_the_friction_term(plant):
+    """Issue 14, target 4: under friction x4 (Coulomb x4, viscous x2) the 10 mm / 50 mm/s
+    move settles later with the nominal feedforward than without it (docs/benchmarks.md,
+    `nctf bench tracking --causes`). The cause, checked here on the physics: the missing
+    viscous force cn v falls with v in the deceleration, a ramp the NCTF integrator follows
+    with a lag (about (dcn a/Kf)/(Ki beta) = 3.9 um), so the table stops a few um past the
+    target, in pre-sliding, from which the law brings it back slowly. Give the feedforward
+    the condition's viscous coefficient and it settles well before the law alone; give it
+    the condition's Coulomb and static friction instead and t_s does not move."""
+    from tools.bench_tracking import MOVES, condition_feedforward
+    design, ffd, pddo = plant
+    st = StageParams(sensor_noise_m=1e-9).with_condition("friction_x4")
+    mv = MOVES["move_10mm_50mmps"]
+    true = condition_feedforward(ffd, st)
+
+    def run(ctrl, f=ffd):
+        tr = simulate(ctrl, st, design, pddo, mv, seed=1000, feedforward=f)
+        return tr, step_metrics(tr["t"], tr["xr"], tr["x"], 0.0, 0.0, mv.height_m)["ts_s"]
+
+    _, ts_alone = run("ar-cm")
+    tr_nom, ts_nom = run("ar-cm+ff")
+    _, ts_visc = run("ar-cm+ff", dataclasses.replace(ffd, alpha_1_per_s=true.alpha_1_per_s))
+    _, ts_fric = run("ar-cm+ff", dataclasses.replace(ffd, coulomb_m_per_s2=true.coulomb_m_per_s2,
+                                                     static_m_per_s2=true.static_m_per_s2))
+    stop = int(np.searchsorted(tr_nom["t"], 0.25))              # the reference stops at h/v + v/a
+    assert -5e-6 < np.min(tr_nom["e"][stop - 50:stop + 50]) < -2e-6   # past the target by the ramp lag
+    assert ts_visc < 0.6 * ts_alone                               # the viscous mismatch is the loss ...
+    assert abs(ts_fric - ts_nom) < 5e-3                           # ... not the friction term's level
+
 def test_tick_with_feedforward_allocates_nothing_that_stays(plant):
     from tests.test_hot_path import build, tick_allocations
     loop = build("ar-cm")

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--design", default="config/design/sim-default.toml")
     p.add_argument("--laws", default=",".join(LAWS), help="comma-separated laws (each with and without +ff)")
     p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+    p.add_argument("--causes", action="store_true",
+                   help="instead: the cases where the feedforward settled slower, with the feedforward's model "
+                        "corrected term by term to the condition's plant (one seed)")
 
 
 _W: dict = {}
@@ -113,6 +116,12 @@ def run(args: argparse.Namespace) -> int:
     from tools.bench import machine
     laws = tuple(x for x in args.laws.split(",") if x)
     t0 = time.monotonic()
+    if args.causes:
+        lines = causes(args.jobs, args.design)
+        print(f"# where the feedforward's t_s losses come from (emulated stage, 1 nm noise, seed 1000, {args.design}),"
+              f" {machine()}, {time.monotonic() - t0:.0f} s wall")
+        print("\n".join(lines))
+        return 0
     res = measure(args.reps, args.jobs, args.design, laws)
     wall = time.monotonic() - t0
     print(f"# tracking with and without feedforward (emulated stage, 1 nm noise, {args.design}, mean of "
@@ -126,3 +135,71 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps({"command": "nctf bench tracking " + " ".join(sys.argv[3:]),
                                                "reps": args.reps, "results": res}, indent=1))
     return 0
+
+
+# -- `--causes`: where the feedforward's losses under mass x2 / friction x4 come from -----------
+#: the cases in which the feedforward settled slower than the law alone (docs/benchmarks.md)
+CAUSE_CASES = (("friction_x4", "move_10mm_50mmps", "ar-cm"), ("mass_x2", "move_2mm_10mmps", "pddo-b"),
+               ("mass_x2", "move_2mm_5mmps", "pddo-b"), ("mass_x2", "move_10mm_50mmps", "pddo-b"))
+VARIANTS = ("off", "nominal", "no friction term", "condition's viscous", "condition's Coulomb+static",
+            "condition's plant", "frictionless stage: off", "frictionless stage: nominal")
+
+
+def condition_feedforward(ffd, stage) -> object:
+    """The [feedforward] table the design procedure would identify on `stage` itself
+    (every term per unit of the effective mass, eq. 1): the model without the error
+    that the default-condition design makes under mass x2 / friction x4."""
+    import dataclasses
+    m = stage.m_eff_kg
+    return dataclasses.replace(
+        ffd, gain_m_per_s2_per_a=stage.force_constant_n_per_a / m, alpha_1_per_s=stage.cn_eff_n_s_per_m / m,
+        coulomb_m_per_s2=stage.fc_eff_n / m, static_m_per_s2=stage.fs_eff_n / m,
+        presliding_stiffness_1_per_s2=stage.bristle_stiffness_n_per_m / m,
+        presliding_damping_1_per_s=stage.bristle_damping_n_s_per_m / m)
+
+
+def _cause(job: tuple[str, str, str, str]) -> dict:
+    import dataclasses
+    from controller.experiments import simulate
+    from controller.metrics import step_metrics
+    from sim_backend.params import StageParams
+    cond, inp_name, law, variant = job
+    inp = MOVES[inp_name]
+    stage = StageParams(sensor_noise_m=1e-9).with_condition(cond)
+    ffd = _W["ffd"]
+    true = condition_feedforward(ffd, stage)
+    ctrl = law + "+ff"
+    if variant == "off":
+        ctrl = law
+    elif variant == "no friction term":
+        ffd = dataclasses.replace(ffd, coulomb_m_per_s2=0.0, static_m_per_s2=0.0)
+    elif variant == "condition's viscous":
+        ffd = dataclasses.replace(ffd, alpha_1_per_s=true.alpha_1_per_s)
+    elif variant == "condition's Coulomb+static":
+        ffd = dataclasses.replace(ffd, coulomb_m_per_s2=true.coulomb_m_per_s2, static_m_per_s2=true.static_m_per_s2)
+    elif variant == "condition's plant":
+        ffd = true
+    elif variant.startswith("frictionless stage"):
+        stage = dataclasses.replace(stage, coulomb_scale=0.0)
+        ffd = dataclasses.replace(ffd, coulomb_m_per_s2=0.0, static_m_per_s2=0.0)
+        ctrl = law if variant.endswith("off") else ctrl
+    tr = simulate(ctrl, stage, _W["design"], _W["pddo"], inp, seed=1000, feedforward=ffd)
+    m = step_metrics(tr["t"], tr["xr"], tr["x"], 0.0, 0.0, inp.height_m)
+    # where the stage sits 0.2 s after the reference has stopped (trapezoid: h/v + v/a)
+    t_end_s = inp.height_m / inp.v_max_m_per_s + inp.v_max_m_per_s / inp.a_max_m_per_s2
+    e_after = tr["e"][int(np.searchsorted(tr["t"], t_end_s + 0.2))]
+    return {"job": job, "max_err_m": float(np.max(np.abs(tr["e"]))), "os_pct": m["os_pct"], "ts_s": m["ts_s"],
+            "e_after_m": float(e_after)}
+
+
+def causes(jobs: int, design: str) -> list[str]:
+    todo = [(c, i, law, v) for c, i, law in CAUSE_CASES for v in VARIANTS]
+    with ProcessPoolExecutor(max_workers=max(1, jobs), initializer=_init, initargs=(design,)) as pool:
+        rows = list(pool.map(_cause, todo))
+    lines = ["| condition | input | law | feedforward | max abs(e) um | OS % | t_s s | e 0.2 s after the stop um |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c, i, law, v = r["job"]
+        lines.append(f"| {c} | {LABEL[i]} | {law.upper()} | {v} | {r['max_err_m'] * 1e6:.3g} | {r['os_pct']:.3f} | "
+                     f"{r['ts_s']:.3f} | {r['e_after_m'] * 1e6:.3g} |")
+    return lines
