@@ -3,7 +3,10 @@ sensor noise, the committed design), each law with and without the feedforward f
 the reference (controller.feedforward, beyond the paper), in the same run: the figures
 of issue 14 (docs/benchmarks.md). Means over `--reps` noise seeds (1000 + rep, as
 `nctf experiment`). Steps are left out: for a step the reference's derivatives are 0
-and the feedforward is exactly 0 (the experiment tables show them)."""
+and the feedforward is exactly 0 (the experiment tables show them).
+`--causes`: the cases where the feedforward settled slower than the law alone, re-run
+with the feedforward's model corrected term by term to the condition's plant, and on a
+frictionless stage (docs/benchmarks.md: which part of the loss is which)."""
 
 from __future__ import annotations
 
