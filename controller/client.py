@@ -5,12 +5,21 @@ numpy arrays with gap detection. Not for the real-time process itself.
     with Client("tcp://127.0.0.1:5555", "tcp://127.0.0.1:5556") as c:
         c.enable(); c.step(1e-3)
         for b in c.subscribe(): print(b.k0, b.x[-1], b.gap)
+
+A service with keys (docs/deploy.md, "Network access") needs this client's secret
+certificate and the service's public one; motion then needs control:
+
+    with Client(cmd, tlm, key="alice.key_secret", server_key="server.key") as c, c.control():
+        c.enable(); c.move_to(2e-3, 0.01, 0.5)
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import threading
 import time
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
@@ -63,9 +72,36 @@ class Message:
     data: dict[str, Any]
 
 
+@dataclass(frozen=True)
+class CurveKeys:
+    """z85 keys of a CURVE client: its own pair and the server's public key."""
+    public: bytes
+    secret: bytes
+    server: bytes
+
+    @classmethod
+    def from_files(cls, key: str | Path, server_key: str | Path) -> "CurveKeys":
+        from controller.auth import load_public, load_secret
+        public, secret = load_secret(key)
+        return cls(public, secret, load_public(server_key))
+
+    def apply(self, sock: zmq.Socket) -> None:
+        sock.curve_secretkey = self.secret
+        sock.curve_publickey = self.public
+        sock.curve_serverkey = self.server
+
+
 class Client:
     def __init__(self, command: str = "tcp://127.0.0.1:5555", telemetry: str = "tcp://127.0.0.1:5556",
-                 timeout_s: float = 2.0, ctx: zmq.Context | None = None) -> None:
+                 timeout_s: float = 2.0, ctx: zmq.Context | None = None, *,
+                 key: str | Path | None = None, server_key: str | Path | None = None,
+                 keys: CurveKeys | None = None) -> None:
+        """`key`: this client's NAME.key_secret; `server_key`: the service's public
+        certificate (both or neither; or `keys`). Without them: no CURVE (a loopback
+        service without keys)."""
+        if (key is None) != (server_key is None):
+            raise ValueError("give both key (this client's .key_secret) and server_key (the service's .key)")
+        self.keys = keys or (CurveKeys.from_files(key, server_key) if key is not None else None)
         self.command_endpoint = command
         self.telemetry_endpoint = telemetry
         self.timeout_s = float(timeout_s)
@@ -81,10 +117,15 @@ class Client:
     # -- connection ----------------------------------------------------------------------
     def connect(self) -> None:
         if self.sock is None:
-            s = self.ctx.socket(zmq.DEALER)
-            s.setsockopt(zmq.LINGER, 0)
-            s.connect(self.command_endpoint)
-            self.sock = s
+            self.sock = self._dealer()
+
+    def _dealer(self) -> zmq.Socket:
+        s = self.ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        if self.keys is not None:
+            self.keys.apply(s)
+        s.connect(self.command_endpoint)
+        return s
 
     def close(self) -> None:
         for s in (self.sock, self.sub):
@@ -147,6 +188,47 @@ class Client:
     def hold(self) -> dict[str, Any]:
         return self.request("hold")
 
+    def stop(self) -> dict[str, Any]:
+        """Decelerated stop of the present motion (docs/protocol.md)."""
+        return self.request("stop")
+
+    def acquire(self) -> dict[str, Any]:
+        """Take control (`locked` if another client holds it). It lapses `lease_s` after
+        this client's last request: keep it with requests, or use `control()`."""
+        return self.request("acquire")
+
+    def release(self) -> dict[str, Any]:
+        return self.request("release")
+
+    @contextlib.contextmanager
+    def control(self, heartbeat_s: float | None = None) -> Iterator["Client"]:
+        """Hold control for the block: acquire, a heartbeat (a ping on a socket of its own,
+        same keys, every lease/4) so the lease lasts while this process lives, release.
+        If the process dies, the heartbeat stops and the service stops the stage."""
+        res = self.acquire()
+        period_s = heartbeat_s or float(res.get("lease_s", 2.0)) / 4.0
+        done = threading.Event()
+
+        def beat() -> None:
+            s = self._dealer()
+            try:
+                while not done.wait(period_s):
+                    s.send(P.pack({"cmd": "ping"}))
+                    if s.poll(int(self.timeout_s * 1000)):
+                        s.recv()
+            finally:
+                s.close(0)
+
+        t = threading.Thread(target=beat, name="nctf-control-heartbeat", daemon=True)
+        t.start()
+        try:
+            yield self
+        finally:
+            done.set()
+            t.join()
+            with contextlib.suppress(ServiceError, ServiceTimeout):
+                self.release()
+
     def step(self, target_m: float) -> dict[str, Any]:
         return self.request("step", target=float(target_m))
 
@@ -182,6 +264,8 @@ class Client:
             s = self.ctx.socket(zmq.SUB)
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.RCVHWM, rcvhwm)
+            if self.keys is not None:
+                self.keys.apply(s)
             for t in topics:
                 s.setsockopt(zmq.SUBSCRIBE, t.encode())
             s.connect(self.telemetry_endpoint)

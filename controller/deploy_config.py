@@ -81,6 +81,9 @@ class CommandLimits:
     #: need (identified K and friction, controller.feasibility) must stay below this share of
     #: [limits] current_clamp_a; the rest is left to the feedback
     current_fraction: float = field(default=0.8, metadata=rng(0.01, 1.0, "share of the current clamp for the reference"))
+    #: `stop` (and the loss of the controlling client): decelerate at least this hard; more
+    #: if the motion itself does (a move stops before its target) or the soft travel needs it
+    stop_a_m_per_s2: float = field(default=0.5, metadata=rng(1e-3, 1e3, "safe-stop deceleration"))
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,19 @@ class ZmqSection:
 
 
 @dataclass(frozen=True)
+class AuthSection:
+    """Who may connect (controller.auth, docs/deploy.md "Network access")."""
+    #: the service's CURVE certificate, NAME.key_secret (mode 0600); "" = no keys: loopback only
+    server_key: str = ""
+    #: allow-list TOML: [clients.NAME] role = "operator" | "observer", public_key = "NAME.key"
+    clients: str = ""
+    #: without keys: the role of every (loopback) client
+    local_role: Literal["operator", "observer"] = "operator"
+    #: control lapses this long after the holder's last request (then: a decelerated stop)
+    lease_s: float = field(default=2.0, metadata=rng(0.1, 3600.0, "control lease"))
+
+
+@dataclass(frozen=True)
 class LogSection:
     level: Literal["debug", "info", "warning", "error"] = "info"
     file: str = ""  # "" = stderr
@@ -117,6 +133,7 @@ class DeployConfig:
     limits: Limits = field(default_factory=Limits)
     commands: CommandLimits = field(default_factory=CommandLimits)
     zmq: ZmqSection = field(default_factory=ZmqSection)
+    auth: AuthSection = field(default_factory=AuthSection)
     log: LogSection = field(default_factory=LogSection)
     stage: StageParams = field(default_factory=StageParams)
     #: the raw [stage] table (what the sim backend factory takes)
@@ -134,7 +151,7 @@ class DeployConfig:
 
 
 _SECTIONS = {"loop": LoopSection, "rt": RtSection, "limits": Limits, "commands": CommandLimits,
-             "zmq": ZmqSection, "log": LogSection, "stage": StageParams}
+             "zmq": ZmqSection, "auth": AuthSection, "log": LogSection, "stage": StageParams}
 
 
 def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = ".") -> DeployConfig:
@@ -154,6 +171,16 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
                           f"the travel range +-{out.stage.travel_limit_m}")
     if out.rt.spin_s >= out.loop.period_s:
         raise ConfigError(f"{where} [rt]: key 'spin_s' = {out.rt.spin_s} must be below [loop] period_s")
+    au = out.auth
+    if au.server_key and not au.clients:
+        raise ConfigError(f"{where} [auth]: key 'server_key' needs key 'clients' (the allow-list file)")
+    if au.clients and not au.server_key:
+        raise ConfigError(f"{where} [auth]: key 'clients' needs key 'server_key' (nctf keys new NAME)")
+    if au.server_key:
+        out = _replace(out, auth=_replace(au, server_key=str(out.resolve(au.server_key)),
+                                          clients=str(out.resolve(au.clients))))
+    from controller.auth import check_endpoints
+    check_endpoints({"command": out.zmq.command, "telemetry": out.zmq.telemetry}, bool(au.server_key), where)
     if "hw" in data and out.loop.hw_file:
         raise ConfigError(f"{where}: give the [hw] table inline or [loop] hw_file, not both")
     if out.loop.backend == "hw":

@@ -29,14 +29,18 @@ from typing import Any
 import numpy as np
 import zmq
 
+from controller import auth as A
 from controller import channel as C
 from controller import protocol as P
 from controller.trajectory import spline_coefficients
+from hal.errors import NctfError
 
 EXIT_CORE_LOST = 3
 TOPICS = (P.TOPIC_TLM, P.TOPIC_EVT, P.TOPIC_STA)
 CLIENT_IDLE_S = 10.0
 PENDING_TIMEOUT_S = 5.0
+AUDIT_SUMMARY_S = 10.0
+INTERNAL_ENV: list[bytes] = []          # a request of the front-end's own (the safe stop): no client to answer
 
 
 class TokenBucket:
@@ -64,13 +68,42 @@ class FrontEnd:
         self.log_stream = log_stream
         self.ranges = ranges_of(cfg)
         self.ctx = zmq.Context(io_threads=1)
+        au = cfg.auth
+        self.auth = A.Auth(au.server_key, au.clients, au.local_role)
+        self.auth.start(self.ctx)
+        self.control = A.Control(au.lease_s)
+        self.enforce_control = self.auth.keyed       # without keys every client is `local`: no one to share with
+        self.command_endpoint, self.telemetry_endpoint = self.z.command, self.z.telemetry
+        self._bind_client_sockets()
+        self.core = C.FrontChannel(runtime_dir, self.ctx, in_hwm=self.z.pending_max)
+        self.status: dict[str, Any] = {"state": "inactive"}
+        self.core_seen_s = 0.0
+        self.core_ever_seen = False
+        self.pending: dict[bytes, tuple] = {}     # fid -> (envelope, sent at, cmd, id, (principal, address))
+        self._fids = itertools.count(1)
+        self.clients: dict[bytes, TokenBucket] = {}
+        self.subscriptions = 0
+        self.seq = {P.TOPIC_EVT: 0, P.TOPIC_STA: 0}
+        self.counters = {"requests": 0, "busy": 0, "refused": 0, "forwarded": 0, "subscriptions_ignored": 0,
+                         "tlm_forwarded": 0, "core_logs": 0, "forbidden": 0, "locked": 0}
+        self.audit_counts: dict[str, dict[str, int]] = {}
+        self.reload_requested = False
+        self.rebinds = 0
+        self.stop_requested = False
+        self.stop_reason = ""
+        self.exit_code = 0
+
+    def _bind_client_sockets(self) -> None:
+        """The ROUTER and the XPUB, CURVE servers when the service has keys. Called again
+        after a reload that revoked a key: every client then connects (and is
+        authenticated) again, and a revoked one cannot."""
         z = self.z
         cmd = self.ctx.socket(zmq.ROUTER)
         cmd.setsockopt(zmq.LINGER, 0)
         cmd.setsockopt(zmq.SNDHWM, 1000)
         cmd.setsockopt(zmq.RCVHWM, 1000)
         cmd.setsockopt(zmq.MAXMSGSIZE, 4 * z.max_request_bytes)   # beyond this the peer is dropped
-        cmd.bind(z.command)
+        self.auth.secure(cmd)
         pub = self.ctx.socket(zmq.XPUB)
         pub.setsockopt(zmq.SNDHWM, z.telemetry_hwm)      # per subscriber; beyond it only that one loses
         pub.setsockopt(zmq.SNDBUF, 256 * 1024)           # kernel buffer per subscriber: bounded, so a
@@ -78,24 +111,34 @@ class FrontEnd:
         pub.setsockopt(zmq.XPUB_MANUAL, 1)
         pub.setsockopt(zmq.LINGER, 500)
         pub.setsockopt(zmq.MAXMSGSIZE, 1024)             # a subscription is short
-        pub.bind(z.telemetry)
+        self.auth.secure(pub)
+        _bind(cmd, self.command_endpoint)
+        _bind(pub, self.telemetry_endpoint)
         self.cmd, self.pub = cmd, pub
-        self.command_endpoint = cmd.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.command_endpoint = cmd.getsockopt_string(zmq.LAST_ENDPOINT)     # "*" resolved: a rebind keeps the port
         self.telemetry_endpoint = pub.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.core = C.FrontChannel(runtime_dir, self.ctx, in_hwm=z.pending_max)
-        self.status: dict[str, Any] = {"state": "inactive"}
-        self.core_seen_s = 0.0
-        self.core_ever_seen = False
-        self.pending: dict[bytes, tuple[list[bytes], float]] = {}
-        self._fids = itertools.count(1)
-        self.clients: dict[bytes, TokenBucket] = {}
         self.subscriptions = 0
-        self.seq = {P.TOPIC_EVT: 0, P.TOPIC_STA: 0}
-        self.counters = {"requests": 0, "busy": 0, "refused": 0, "forwarded": 0, "subscriptions_ignored": 0,
-                         "tlm_forwarded": 0, "core_logs": 0}
-        self.stop_requested = False
-        self.stop_reason = ""
-        self.exit_code = 0
+
+    def reload_keys(self, now_s: float) -> bool:
+        """SIGHUP: read the server key and the allow-list again. A removed, revoked or
+        changed key loses its connections (both sockets are bound anew) and, if it held
+        control, control (with the safe stop). A broken file keeps the old keys."""
+        try:
+            added, gone = self.auth.reload()
+        except Exception as exc:  # noqa: BLE001 - ConfigError or an OSError: say it, keep the old keys
+            self.log.error("keys_reload_failed", error=str(exc), kept="the previous keys")
+            return False
+        self.log.info("keys_reloaded", clients=len(self.auth.by_name), added=sorted(added), removed=sorted(gone))
+        if gone:
+            for name in gone:
+                h = self.control.drop(name)
+                if h is not None:
+                    self._lost_control(h, "key revoked", now_s)
+            self.cmd.close(0)
+            self.pub.close(0)
+            self._bind_client_sockets()
+            self.rebinds += 1
+        return True
 
     # -- client requests ------------------------------------------------------------------------
     def _reply(self, env: list[bytes], reply: dict[str, Any]) -> None:
@@ -118,51 +161,66 @@ class FrontEnd:
             return f"more than {self.z.client_rate_hz:g} requests/s (burst {self.z.client_burst}) from this client"
         return ""
 
-    def handle(self, frames: list[bytes], now_s: float) -> None:
+    def handle(self, frames: list[Any], now_s: float) -> None:
+        """One request from the ROUTER (frames received with copy=False: the last one
+        carries the ZAP User-Id and the peer address)."""
         self.counters["requests"] += 1
-        if len(frames) == 3 and frames[1] == b"":       # REQ client: [id, "", payload]
-            env, raw = frames[:2], frames[2]
-        elif len(frames) == 2:                          # DEALER client: [id, payload]
-            env, raw = frames[:1], frames[1]
+        last = frames[-1]
+        data = [f.bytes if isinstance(f, zmq.Frame) else f for f in frames]
+        if len(data) == 3 and data[1] == b"":            # REQ client: [id, "", payload]
+            env, raw = data[:2], data[2]
+        elif len(data) == 2:                            # DEALER client: [id, payload]
+            env, raw = data[:1], data[1]
         else:
-            self._reply(frames[:1], P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame"))
+            self._reply(data[:1], P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame"))
+            return
+        who = self.auth.principal(last)
+        if who is None:                                 # its key was revoked since it connected
+            self.counters["forbidden"] += 1
+            self._audit(None, A.Auth.address(last), "?", None, P.FORBIDDEN, "key not on the allow-list")
+            self._reply(env, P.error_reply(None, P.FORBIDDEN, "this key is not (or no longer) on the allow-list"))
             return
         why = self._client_ok(env[0], now_s)
         if why:
             self.counters["busy"] += 1
+            self._count(who, "busy")
             self._reply(env, P.error_reply(None, P.BUSY, why))
             return
-        rid = None
+        self.control.touch(who, now_s)                  # any request of the holder renews its lease
+        rid, cmd = None, "?"
         try:
-            rid, req = P.validate_raw(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"))
+            rid, req = P.validate_raw(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"),
+                                      gate=lambda c: self._gate(who, c))
         except P.ProtocolError as exc:
             rid = getattr(exc, "rid", None)
-            self.counters["refused"] += 1
-            self.log.info("command_refused", code=exc.code, message=exc.message, id=rid)
+            self.counters["locked" if exc.code == P.LOCKED else "forbidden" if exc.code == P.FORBIDDEN
+                          else "refused"] += 1
+            self._audit(who, A.Auth.address(last), _cmd_of(raw), rid, exc.code, exc.message)
             self._reply(env, P.error_reply(rid, exc.code, exc.message))
             return
         except Exception as exc:  # noqa: BLE001 - a bug in validation: report it, keep serving
             self.log.error("validation_internal_error", error=repr(exc))
             self._reply(env, P.error_reply(rid, P.INTERNAL, f"{type(exc).__name__}: {exc}"))
             return
+        cmd = req.cmd
+        address = A.Auth.address(last)
+        if cmd in A.QUERIES or cmd in A.CONTROL:
+            if cmd in A.QUERIES:
+                self._count(who, "queries")
+            self._reply(env, self._answer_here(who, address, req, now_s))
+            return
         if not self.core_ever_seen:
             self.counters["busy"] += 1
             self._reply(env, P.error_reply(rid, P.BUSY, "the real-time core is not running yet"))
             return
-        if req.cmd == "ping":
-            self._reply(env, P.ok_reply(rid, {"time_s": time.time(), "monotonic_s": time.monotonic(),
-                                              "tick": self.status.get("tick", -1)}))
-            return
-        if req.cmd == "status":
-            self._reply(env, P.ok_reply(rid, self.status_reply()))
-            return
         if len(self.pending) >= self.z.pending_max:
             self.counters["busy"] += 1
+            self._count(who, "busy")
             self._reply(env, P.error_reply(rid, P.BUSY, f"{len(self.pending)} requests wait for the core, "
                                                         f"at most [zmq] pending_max = {self.z.pending_max}"))
             return
         args = dict(req.args)
-        if req.cmd == "trajectory":
+        if cmd == "trajectory":
             # the costly part of a trajectory is done here, not in the core: the spline
             # (controller.trajectory) and the check that the amplifier can follow it
             pts = args["points"]
@@ -170,27 +228,99 @@ class FrontEnd:
             why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], args["dt"])
             if why:
                 self.counters["refused"] += 1
+                self._audit(who, address, cmd, rid, P.OUT_OF_RANGE, why)
                 self._reply(env, P.error_reply(rid, P.OUT_OF_RANGE, why))
                 return
             blobs = (np.ascontiguousarray(pts, dtype="<f8"), np.ascontiguousarray(coeffs, dtype="<f8"))
             del args["points"]
         else:
             blobs = ()
+        if not self._forward(env, P.Request(cmd=cmd, id=req.id, args=args), blobs, now_s, (who, address)):
+            self.counters["busy"] += 1
+            self._count(who, "busy")
+            self._reply(env, P.error_reply(rid, P.BUSY, "the core's request queue is full"))
+
+    def _forward(self, env: list[bytes], req: P.Request, blobs: tuple, now_s: float,
+                 who: tuple[A.Principal | None, str]) -> bool:
         fid = next(self._fids).to_bytes(8, "little")
-        body = {"cmd": req.cmd, "id": req.id, "args": args}
+        body = {"cmd": req.cmd, "id": req.id, "args": req.args}
         if blobs:
             body["blobs"] = ["points", "spline"]
         if not self.core.send_request(fid, body, blobs):
-            self.counters["busy"] += 1
-            self._reply(env, P.error_reply(rid, P.BUSY, "the core's request queue is full"))
-            return
+            return False
         self.counters["forwarded"] += 1
-        self.pending[fid] = (env, now_s)
+        self.pending[fid] = (env, now_s, req.cmd, req.id, who)
+        return True
 
-    def status_reply(self) -> dict[str, Any]:
+    def _gate(self, who: A.Principal, cmd: str) -> None:
+        """Role, then control: forbidden or locked (before the arguments are looked at)."""
+        if not self.auth.allowed(who, cmd):
+            raise P.ProtocolError(P.FORBIDDEN, f"{cmd!r} needs the role operator; {who.name!r} is {who.role}")
+        if self.enforce_control and cmd not in A.NEEDS_CONTROL_EXCEPT and not self.control.holds(who):
+            h = self.control.holder
+            raise P.ProtocolError(P.LOCKED, f"{cmd!r} needs control: send acquire first" if h is None else
+                                  f"{cmd!r} needs control, and control is held by {h.name!r}")
+
+    def _answer_here(self, who: A.Principal, address: str, req: P.Request, now_s: float) -> dict[str, Any]:
+        """ping, status, acquire, release: the front-end's own."""
+        rid, cmd = req.id, req.cmd
+        if cmd == "ping":
+            return P.ok_reply(rid, {"time_s": time.time(), "monotonic_s": time.monotonic(),
+                                    "tick": self.status.get("tick", -1)})
+        if cmd == "status":
+            return P.ok_reply(rid, self.status_reply(who, now_s))
+        if cmd == "acquire":
+            why = self.control.acquire(who, address, now_s)
+            if why:
+                self.counters["locked"] += 1
+                self._audit(who, address, cmd, rid, P.LOCKED, why)
+                return P.error_reply(rid, P.LOCKED, why)
+            self._audit(who, address, cmd, rid, "ok", "")
+            if self.control.since_s == now_s:
+                self.publish_event({"kind": "control", "event": "acquired", "holder": who.name, "t": now_s})
+            return P.ok_reply(rid, {"holder": who.name, "lease_s": self.control.lease_s,
+                                    "enforced": self.enforce_control})
+        released = self.control.release(who)             # release
+        self._audit(who, address, cmd, rid, "ok", "" if released else "did not hold control")
+        if released:
+            self.publish_event({"kind": "control", "event": "released", "holder": who.name, "t": now_s})
+        return P.ok_reply(rid, {"released": released})
+
+    def _lost_control(self, holder: A.Principal, reason: str, now_s: float) -> None:
+        """The holder's lease lapsed (or its key was revoked): a decelerated stop of any
+        motion (docs/protocol.md, "Roles and control")."""
+        moving = self.status.get("state") == "active"
+        self.log.warning("control_lost", client=holder.name, reason=reason, address=self.control.address,
+                         stop=moving)
+        self.publish_event({"kind": "control", "event": "lost", "holder": holder.name, "reason": reason,
+                            "t": now_s})
+        if moving and not self._forward(INTERNAL_ENV, P.Request(cmd="stop", id=f"lease:{holder.name}"), (),
+                                        now_s, (holder, "front-end")):
+            self.log.error("safe_stop_not_sent", detail="the core's request queue is full")
+
+    # -- audit ------------------------------------------------------------------------------------
+    def _audit(self, who: A.Principal | None, address: str, cmd: str, rid: Any, outcome: str, detail: str) -> None:
+        """One line per command (not per query or busy refusal: those are counted, _audit_summary)."""
+        self.log.info("audit", client=who.name if who else "?", role=who.role if who else "?", address=address,
+                      cmd=cmd, id=rid, outcome=outcome, **({"detail": detail} if detail else {}))
+
+    def _count(self, who: A.Principal, what: str) -> None:
+        c = self.audit_counts.setdefault(who.name, {"queries": 0, "busy": 0})
+        c[what] += 1
+
+    def _audit_summary(self) -> None:
+        if self.audit_counts:
+            self.log.info("audit_summary", interval_s=AUDIT_SUMMARY_S, clients=self.audit_counts)
+            self.audit_counts = {}
+
+    def status_reply(self, who: A.Principal | None = None, now_s: float | None = None) -> dict[str, Any]:
         out = dict(self.status)
         out["frontend"] = {**self.counters, "pending": len(self.pending), "clients": len(self.clients),
-                           "subscriptions": self.subscriptions, "pid": os.getpid()}
+                           "subscriptions": self.subscriptions}
+        out["control"] = self.control.describe(who, time.monotonic() if now_s is None else now_s)
+        out["control"]["enforced"] = self.enforce_control
+        if who is not None:
+            out["client"] = {"name": who.name, "role": who.role}
         return out
 
     # -- from the core ----------------------------------------------------------------------------
@@ -219,9 +349,15 @@ class FrontEnd:
         elif kind == C.K_REP:
             self.status = P.unpack(frames[3])
             self.core_ever_seen = True
-            env = self.pending.pop(frames[1], None)
-            if env is not None:
-                self._reply(env[0], P.unpack(frames[2]))
+            p = self.pending.pop(frames[1], None)
+            if p is not None:
+                env, _, cmd, rid, (who, address) = p
+                reply = P.unpack(frames[2])
+                err = reply.get("error") or {}
+                self._audit(who, address, cmd, rid, "ok" if reply.get("ok") else err.get("code", "?"),
+                            err.get("message", ""))
+                if env is not INTERNAL_ENV:
+                    self._reply(env, reply)
         elif kind == C.K_STA:
             self.status = P.unpack(frames[1])
             self.core_ever_seen = True         # ready: a full status is here
@@ -254,15 +390,17 @@ class FrontEnd:
 
     # -- the loop -----------------------------------------------------------------------------------
     def run(self, core_timeout_s: float = 2.0) -> int:
-        poller = zmq.Poller()
-        poller.register(self.cmd, zmq.POLLIN)
-        poller.register(self.pub, zmq.POLLIN)
-        poller.register(self.core.pull, zmq.POLLIN)
         sta_every_s = 1.0 / self.z.status_hz
         next_sta = next_hb = time.monotonic()
+        next_audit = next_sta + AUDIT_SUMMARY_S
         listening = False
         core_lost = False
+        poller, bound = None, -1
         while not self.stop_requested:
+            if bound != self.rebinds:                    # (re)bound client sockets: poll the new ones
+                poller, bound = zmq.Poller(), self.rebinds
+                for sock in (self.cmd, self.pub, self.core.pull):
+                    poller.register(sock, zmq.POLLIN)
             events = dict(poller.poll(10))
             now = time.monotonic()
             if self.core.pull in events:
@@ -275,7 +413,7 @@ class FrontEnd:
             if self.cmd in events:
                 for _ in range(100):
                     try:
-                        frames = self.cmd.recv_multipart(zmq.NOBLOCK)
+                        frames = self.cmd.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:
                         break
                     self.handle(frames, now)
@@ -288,20 +426,32 @@ class FrontEnd:
             if not listening and self.core_ever_seen:
                 listening = True          # ready: the core runs and its status is here
                 self.log.info("listening", command=self.command_endpoint, telemetry=self.telemetry_endpoint,
-                              pid=os.getpid())
+                              pid=os.getpid(), curve=self.auth.keyed, clients=len(self.auth.by_name),
+                              local_role=None if self.auth.keyed else self.auth.local.role)
+            lapsed = self.control.expired(now)
+            if lapsed is not None:
+                self._lost_control(lapsed, f"no request for {self.control.lease_s} s (lease)", now)
+            if self.reload_requested:
+                self.reload_requested = False
+                self.reload_keys(now)
             if now >= next_hb:
                 self.core.heartbeat()
                 next_hb = now + 0.1
-                for fid in [f for f, (_, t) in self.pending.items() if now - t > PENDING_TIMEOUT_S]:
-                    env, _ = self.pending.pop(fid)
-                    self._reply(env, P.error_reply(None, P.BUSY, f"the core did not answer within {PENDING_TIMEOUT_S} s"))
+                for fid in [f for f, p in self.pending.items() if now - p[1] > PENDING_TIMEOUT_S]:
+                    env = self.pending.pop(fid)[0]
+                    if env is not INTERNAL_ENV:
+                        self._reply(env, P.error_reply(None, P.BUSY, f"the core did not answer within {PENDING_TIMEOUT_S} s"))
             if now >= next_sta:
                 next_sta = now + sta_every_s
                 if self.core_ever_seen:
                     self.publish_status()
+            if now >= next_audit:
+                next_audit = now + AUDIT_SUMMARY_S
+                self._audit_summary()
             if self.core_ever_seen and now - self.core_seen_s > core_timeout_s:
                 core_lost = True
                 break
+        self._audit_summary()
         if core_lost:
             self.log.error("core_lost", detail=f"no message from the real-time core for {core_timeout_s} s")
             self.publish_event({"kind": "core_lost", "t": now})
@@ -326,7 +476,32 @@ class FrontEnd:
         self.core.close()
         self.cmd.close(0)
         self.pub.close()
+        self.auth.stop()
         self.ctx.term()
+
+
+def _bind(sock: zmq.Socket, endpoint: str, timeout_s: float = 2.0) -> None:
+    """bind, retrying EADDRINUSE for a while (a rebind right after close: the I/O thread
+    releases the port asynchronously)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            sock.bind(endpoint)
+            return
+        except zmq.ZMQError as exc:
+            if exc.errno != zmq.EADDRINUSE or time.monotonic() > end:
+                raise
+            time.sleep(0.02)
+
+
+def _cmd_of(raw: bytes) -> str:
+    """The command name of a refused request, for the audit line (never its arguments)."""
+    try:
+        obj = P.unpack(raw)
+    except Exception:  # noqa: BLE001
+        return "?"
+    cmd = obj.get("cmd") if isinstance(obj, dict) else None
+    return cmd[:32] if isinstance(cmd, str) else "?"
 
 
 # -- process entry ----------------------------------------------------------------------------------
@@ -344,6 +519,11 @@ def main(argv: list[str] | None = None) -> int:
     z = dataclasses.replace(cfg.zmq, command=args.command or cfg.zmq.command,
                             telemetry=args.telemetry or cfg.zmq.telemetry)
     cfg = dataclasses.replace(cfg, zmq=z)
+    try:
+        A.check_endpoints({"command": z.command, "telemetry": z.telemetry}, bool(cfg.auth.server_key), args.config)
+    except Exception as exc:  # noqa: BLE001 - ConfigError: the message says what to add
+        print(f"nctf serve: {exc}", file=sys.stderr)
+        return 2
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
     log = logs.get("nctf.frontend")
     if cfg.rt.frontend_cpu >= 0 and hasattr(os, "sched_setaffinity"):
@@ -357,12 +537,20 @@ def main(argv: list[str] | None = None) -> int:
         log.error("frontend_bind_failed", error=str(exc), command=z.command, telemetry=z.telemetry)
         print(f"nctf serve: front-end cannot bind: {exc}", file=sys.stderr)
         return 2
+    except NctfError as exc:                           # a key or allow-list file: named in the message
+        log.error("frontend_keys_failed", error=str(exc))
+        print(f"nctf serve: {exc}", file=sys.stderr)
+        return 2
 
     def stop(signum: int, frame: Any) -> None:  # noqa: ARG001
         fe.stop_requested = True
         fe.stop_reason = signal.Signals(signum).name
 
+    def reload(signum: int, frame: Any) -> None:  # noqa: ARG001
+        fe.reload_requested = True
+
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGHUP, reload)               # keys and allow-list: read again
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # the launcher decides; Ctrl-C reaches it too
     return fe.run()
 

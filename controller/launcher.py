@@ -7,6 +7,7 @@ config, supervise them, give one exit code (docs/service.md, "Two processes").
   current and reports), then the front-end, which forwards the core's last lines.
 - The front-end dies: the core holds the stage; the front-end is started again (at
   most `RESTARTS_PER_MINUTE` times a minute) and takes over.
+- SIGHUP: forwarded to the front-end, which reads its keys and allow-list again.
 - The core dies: the front-end reports `core_lost` to clients and exits; the exit code
   is the core's (non-zero).
 """
@@ -85,10 +86,16 @@ class Launcher:
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         self.stop_signal = signum
 
+    def _on_hup(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        """SIGHUP (systemctl reload): the front-end reads its keys again; the core is not touched."""
+        if self.front is not None and self.front.poll() is None:
+            self.front.send_signal(signal.SIGHUP)
+
     # -- supervision ------------------------------------------------------------------------
     def run(self) -> int:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGHUP, self._on_hup)
         try:
             if not self.start_core():
                 return self.core.returncode if self.core and self.core.returncode else EXIT_STARTUP
@@ -131,7 +138,8 @@ class Launcher:
                     # it cannot bind, or keeps dying: stop the service safely
                     core.send_signal(signal.SIGTERM)
                     rc = _wait(core, 15.0)
-                    return rc or rc_front or 1
+                    rc = 128 - rc if rc < 0 else rc
+                    return rc_front or rc or 1
                 self.restarts.append(now)
                 self.start_front()
             time.sleep(0.05)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import msgpack
 import numpy as np
@@ -26,7 +26,10 @@ OUT_OF_RANGE = "out_of_range"
 WRONG_STATE = "wrong_state"
 INTERNAL = "internal"
 BUSY = "busy"          # a rate, connection or queue limit of the front-end: retry later
-ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL, BUSY)
+FORBIDDEN = "forbidden"  # the client's role does not allow the command (controller.auth)
+LOCKED = "locked"      # the command needs control, and this client does not hold it
+ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL, BUSY,
+               FORBIDDEN, LOCKED)
 
 LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
 
@@ -44,6 +47,9 @@ COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "estop": {},
     "reset": {},
     "hold": {},
+    "stop": {},
+    "acquire": {},
+    "release": {},
     "step": {"target": (F, True)},
     "move": {"target": (F, True), "v_max": (F, True), "a_max": (F, True)},
     "sine": {"amplitude": (F, True), "frequency": (F, True), "cycles": (F, False), "offset": (F, False)},
@@ -204,14 +210,19 @@ def need_active(cmd: str, state: str) -> None:
                             + (" (reset, then enable)" if state == "fault" else " (enable first)"))
 
 
-def validate_raw(raw: bytes, max_bytes: int, r: Ranges, state: str) -> tuple[Any, Request]:
+def validate_raw(raw: bytes, max_bytes: int, r: Ranges, state: str,
+                 gate: Callable[[str], None] | None = None) -> tuple[Any, Request]:
     """bytes -> (id, validated Request), or ProtocolError (with `.rid`, the id to echo).
-    The cheap state check of a trajectory comes before its points are looked at (a
-    refused 100,000-point upload must not cost its validation)."""
+    The cheap checks come before the arguments are looked at (a refused 100,000-point
+    upload must not cost its validation): `gate(cmd)` (the front-end's role and control
+    check, raising ProtocolError) for a known command, then the state of a trajectory."""
     obj = decode_request(raw, max_bytes)
     rid = request_id(obj)
     try:
-        if obj.get("cmd") == "trajectory":
+        cmd = obj.get("cmd")
+        if gate is not None and isinstance(cmd, str) and cmd in COMMANDS:
+            gate(cmd)
+        if cmd == "trajectory":
             need_active("trajectory", state)
         return rid, validate(obj, r)
     except ProtocolError as exc:

@@ -33,7 +33,7 @@ from controller.loop import ControlLoop
 from controller.recorder import FLAG_OVERRUN, Recorder
 from controller.rt import RtClock, VirtualClock, schedule, setup_realtime, undo_realtime
 from controller.supervisor import Supervisor
-from controller.trajectory import Buffered, Hold, Move, Sine, Step, spline_coefficients
+from controller.trajectory import Buffered, Hold, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
@@ -314,6 +314,16 @@ class Service:
         elif cmd == "hold":
             ref.hold(ref.last_m)
             result = {"xr": ref.last_m}
+        elif cmd == "stop":
+            # decelerated stop from the reference's present position and velocity
+            now = ref.now
+            a = stop_deceleration(now.p_m, now.v_m_per_s, self.cfg.commands.stop_a_m_per_s2, ref.segment,
+                                  self.ranges.soft_travel_m)
+            seg = Stop(ref.last_m, now.v_m_per_s, a, t_next)
+            ref.set(seg)
+            result = {"xr_final": seg.final_m, "duration_s": seg.duration_s, "a": a}
+        elif cmd in ("acquire", "release"):
+            result = {"enforced": False}                 # control is the front-end's (controller.auth)
         elif cmd == "step":
             self._need_active(cmd)
             self._check_jump("a step of", a["target"])
@@ -429,6 +439,7 @@ class Service:
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)     # a reload is the front-end's (its keys), never the loop's
 
     def run(self, max_ticks: int | None = None, seconds: float | None = None) -> int:
         """Run until stopped (signal, request_stop, max_ticks or seconds). Returns the
@@ -649,10 +660,11 @@ class CoreLogWriter:
     log = debug = info = warn = warning = error = critical = exception = fatal = msg
 
 
-def wait_for_frontend(ch: CoreChannel, timeout_s: float) -> bool:
-    """Before the loop starts: wait until the front-end is connected (its heartbeat)."""
+def wait_for_frontend(ch: CoreChannel, timeout_s: float, stopped: Any = lambda: False) -> bool:
+    """Before the loop starts: wait until the front-end is connected (its heartbeat),
+    or a stop is asked for."""
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    while time.monotonic() < end and not stopped():
         if ch.pull.poll(100):
             if ch.recv() is not None:
                 return True
@@ -709,8 +721,9 @@ def core_main(argv: list[str] | None = None) -> int:
     writer.service = svc
     svc.install_signal_handlers()
     print("ready", flush=True)                          # the launcher starts the front-end now
-    if not wait_for_frontend(ch, args.frontend_wait_s):
-        log.error("startup_failed", error=f"no front-end within {args.frontend_wait_s} s")
+    if not wait_for_frontend(ch, args.frontend_wait_s, lambda: svc.stop_requested):
+        log.error("startup_failed", error=f"no front-end within {args.frontend_wait_s} s"
+                  + (f" (stopped: {svc.stop_reason})" if svc.stop_requested else ""))
         svc._shutdown()
         return 2
     svc.frontend_connected = True

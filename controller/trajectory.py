@@ -171,6 +171,52 @@ class Move(Segment):
         return t_s - self.t0_s >= self.duration_s
 
 
+class Stop(Segment):
+    """A decelerated stop: from position p0 and velocity v0 at t0, constant deceleration
+    `a` to rest, then hold. p(tau) = p0 + v0 tau - sgn(v0) a tau^2 / 2 for
+    0 <= tau <= |v0| / a (the safe stop when a controlling client is lost)."""
+
+    def __init__(self, p0_m: float, v0_m_per_s: float, a_m_per_s2: float, t0_s: float) -> None:
+        self.start_m = float(p0_m)
+        self.v0 = float(v0_m_per_s)
+        self.a = float(a_m_per_s2)
+        self.t0_s = float(t0_s)
+        self.sign = 1.0 if self.v0 >= 0.0 else -1.0
+        self.duration_s = abs(self.v0) / self.a if self.a > 0.0 else 0.0
+        self.final_m = self.start_m + 0.5 * self.v0 * self.duration_s      # stopping distance v0^2 / (2 a)
+
+    def pva(self, t_s: float, out: Pva) -> None:
+        tau = t_s - self.t0_s
+        if tau >= self.duration_s:
+            out.p_m, out.v_m_per_s, out.a_m_per_s2 = self.final_m, 0.0, 0.0
+            return
+        if tau < 0.0:
+            tau = 0.0
+        da = -self.sign * self.a
+        out.p_m = self.start_m + tau * (self.v0 + 0.5 * da * tau)
+        out.v_m_per_s = self.v0 + da * tau
+        out.a_m_per_s2 = da
+
+    def done(self, t_s: float) -> bool:
+        return t_s - self.t0_s >= self.duration_s
+
+
+def stop_deceleration(p_m: float, v_m_per_s: float, a_min_m_per_s2: float, segment: Segment,
+                      soft_travel_m: float) -> float:
+    """The deceleration of a safe stop [m/s^2]: at least `a_min`, at least the segment's
+    own (a move stops at or before its target, a sine inside its envelope), and enough
+    to come to rest inside the soft travel."""
+    a = float(a_min_m_per_s2)
+    if isinstance(segment, Move):
+        a = max(a, segment.a)
+    elif isinstance(segment, Sine):
+        a = max(a, segment.amplitude_m * segment.w_rad_per_s ** 2)
+    room = soft_travel_m - p_m if v_m_per_s > 0.0 else soft_travel_m + p_m
+    if v_m_per_s != 0.0 and room > 0.0:
+        a = max(a, v_m_per_s * v_m_per_s / (2.0 * room))
+    return a
+
+
 def spline_coefficients(points_m) -> "np.ndarray":
     """(4, n-1) float64 array: rows c0, c1, c2, c3 of the C2 cubic through the points
     at unit spacing with zero slope at both ends: on interval j, with u in [0, 1),

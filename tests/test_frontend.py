@@ -137,7 +137,7 @@ def test_the_front_end_dies_the_core_holds_a_new_front_end_takes_over(tmp_path):
             wait_for(lambda: abs(c.status()["e"]) < 20e-9, 20, "the stage to settle")
             time.sleep(0.5)
             st0 = c.status()
-            fe_pid = st0["frontend"]["pid"]
+            fe_pid = srv.find("frontend_started")["pid"]   # not in status: a pid tells a client nothing it needs
         os.kill(fe_pid, signal.SIGKILL)
         # the launcher starts a new front-end on the same endpoints; the core held the stage
         ev = wait_for(lambda: len([e for e in srv.events() if e.get("event") == "frontend_started"]) >= 2, 30,
@@ -145,7 +145,7 @@ def test_the_front_end_dies_the_core_holds_a_new_front_end_takes_over(tmp_path):
         assert ev
         with Client(cmd_ep, tlm_ep, timeout_s=10) as c:
             st1 = wait_for(lambda: _status_or_none(c), 30, "the new front-end to answer")
-            assert st1["frontend"]["pid"] != fe_pid
+            assert srv.find("frontend_started")["pid"] != fe_pid
             assert st1["state"] == "active" and st1["fault"] == "none"
             # the loop stayed closed on the same reference: the position is held. Not to
             # the paper's 100 nm band: a fresh Python front-end starting on a busy 2-core

@@ -6,6 +6,7 @@
     drivers  the hw drivers' cost per tick over the emulator (tools/bench_drivers.py)
     tracking moves and the paper's sines with and without feedforward (tools/bench_tracking.py)
     stress   what clients can do to the loop, against an idle run (tools/bench_stress.py)
+    auth     what CURVE authentication costs: round trips and telemetry with and without (tools/bench_auth.py)
 
 Medians over repeats measured in one run; the machine is shared and noisy.
 """
@@ -19,7 +20,7 @@ import statistics
 import sys
 import time
 
-WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress")
+WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -105,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
               f"{res['plant_presliding_us']:.2f} us pre-sliding")
         return 0
     module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers",
-                                     "tracking": "tools.bench_tracking", "stress": "tools.bench_stress"}[args.what])
+                                     "tracking": "tools.bench_tracking", "stress": "tools.bench_stress",
+                                     "auth": "tools.bench_auth"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.rest)) or 0)

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("tools.bench", "benchmarks: law step cost, simulation speed, loop timing, drivers"),
     "serve": ("tools.serve", "run the real-time controller service"),
     "client": ("tools.client", "command a running service"),
+    "keys": ("tools.keys", "make a CURVE key pair (zmq certificate files) for the service or a client"),
     "record": ("tools.record", "record telemetry from a running service to a file"),
     "plot": ("tools.plot", "plot a recorded telemetry file"),
     "emulate": ("tools.emulate", "run the emulated stage as devices (pty + CAN)"),

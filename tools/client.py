@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -12,13 +13,25 @@ def add_endpoint_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--command-endpoint", default="tcp://127.0.0.1:5555", help="the service's ROUTER endpoint")
     parser.add_argument("--telemetry-endpoint", default="tcp://127.0.0.1:5556", help="the service's PUB endpoint")
     parser.add_argument("--timeout", type=float, default=2.0, help="reply timeout [s]")
+    parser.add_argument("--key", default=os.environ.get("NCTF_KEY"),
+                        help="this client's secret certificate NAME.key_secret (a service with keys; env NCTF_KEY)")
+    parser.add_argument("--server-key", default=os.environ.get("NCTF_SERVER_KEY"),
+                        help="the service's public certificate SERVER.key (env NCTF_SERVER_KEY)")
+
+
+def make_client(args: argparse.Namespace, **kw):
+    """The Client for the endpoint and key options (an error naming the missing option)."""
+    from controller.client import Client
+    if (args.key is None) != (args.server_key is None):
+        raise SystemExit("nctf: give both --key (yours, .key_secret) and --server-key (the service's .key)")
+    return Client(args.command_endpoint, args.telemetry_endpoint, key=args.key, server_key=args.server_key, **kw)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_endpoint_arguments(parser)
     sub = parser.add_subparsers(dest="cmd", required=True, metavar="CMD")
-    for name in ("ping", "status", "enable", "disable", "hold", "estop", "reset"):
-        sub.add_parser(name)
+    for name in ("ping", "status", "enable", "disable", "hold", "stop", "estop", "reset"):
+        sub.add_parser(name, help="decelerated stop of the present motion" if name == "stop" else None)
     p = sub.add_parser("step", help="reference jumps to TARGET [m]")
     p.add_argument("target", type=float)
     p = sub.add_parser("move", help="smooth move to TARGET [m]")
@@ -38,11 +51,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-ff", dest="feedforward", action="store_false", help="switch the feedforward off")
 
 
-def run(args: argparse.Namespace) -> int:
-    from controller.client import Client, ServiceError, ServiceTimeout
+#: commands that need control on a service with keys: the command line takes control for
+#: the one command and gives it back (a motion it started runs on; anyone can estop it)
+NEEDS_CONTROL = ("enable", "disable", "hold", "stop", "reset", "step", "move", "sine", "controller")
 
-    with Client(args.command_endpoint, args.telemetry_endpoint, timeout_s=args.timeout) as c:
+
+def run(args: argparse.Namespace) -> int:
+    from controller.client import ServiceError, ServiceTimeout
+    from hal.errors import NctfError
+
+    try:
+        client = make_client(args, timeout_s=args.timeout)
+    except NctfError as exc:
+        print(f"nctf client: {exc}", file=sys.stderr)
+        return 2
+    with client as c:
+        took = False
         try:
+            if args.cmd in NEEDS_CONTROL and args.key is not None:
+                took = c.acquire().get("enforced", False)
             if args.cmd == "step":
                 res = c.step(args.target)
             elif args.cmd == "move":
@@ -53,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
                 res = c.controller(args.name, args.feedforward)
             else:
                 res = c.request(args.cmd)
+            if took:
+                c.release()
         except ServiceError as exc:
             print(json.dumps({"ok": False, "error": {"code": exc.code, "message": exc.message}}))
             return 1

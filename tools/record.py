@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from tools.client import add_endpoint_arguments
+from tools.client import add_endpoint_arguments, make_client
 
 UNITS = {"k": "tick index", "t": "s", "xr": "m", "x": "m", "e": "m", "i": "A", "u_p1": "law term", "u_p2": "law term",
          "integral": "A", "late": "s", "compute": "s", "flags": "bits: 0 active, 1 fault, 2 overrun, 8-15 fault code"}
@@ -50,8 +50,13 @@ def save(path: str | Path, trace: dict[str, np.ndarray], gaps: int, batches: int
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.client import Client
-    with Client(args.command_endpoint, args.telemetry_endpoint) as c:
+    from hal.errors import NctfError
+    try:
+        client = make_client(args)
+    except NctfError as exc:
+        print(f"nctf record: {exc}", file=sys.stderr)
+        return 2
+    with client as c:
         trace, gaps, n = record(c, args.seconds)
     if not trace:
         print("nctf record: no telemetry received", file=sys.stderr)

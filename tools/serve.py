@@ -22,8 +22,11 @@ def run(args: argparse.Namespace) -> int:
     from controller.launcher import serve
     from hal.errors import NctfError
 
+    from controller.auth import check_endpoints
     try:
-        deploy_config.load(args.config)        # fail here, naming file and key, before any process starts
+        cfg = deploy_config.load(args.config)  # fail here, naming file and key, before any process starts
+        check_endpoints({"command": args.command or cfg.zmq.command, "telemetry": args.telemetry or cfg.zmq.telemetry},
+                        bool(cfg.auth.server_key), args.config)
     except NctfError as exc:
         print(f"nctf serve: {exc}", file=sys.stderr)
         return 2
