@@ -204,14 +204,14 @@ class FrontEnd:
             return
         cmd = req.cmd
         address = A.Auth.address(last)
+        if not self.core_ever_seen:                     # no status from the core yet: nothing true to say
+            self.counters["busy"] += 1
+            self._reply(env, P.error_reply(rid, P.BUSY, "the real-time core is not running yet"))
+            return
         if cmd in A.QUERIES or cmd in A.CONTROL:
             if cmd in A.QUERIES:
                 self._count(who, "queries")
             self._reply(env, self._answer_here(who, address, req, now_s))
-            return
-        if not self.core_ever_seen:
-            self.counters["busy"] += 1
-            self._reply(env, P.error_reply(rid, P.BUSY, "the real-time core is not running yet"))
             return
         if len(self.pending) >= self.z.pending_max:
             self.counters["busy"] += 1
