@@ -3,11 +3,16 @@ mode on CAN. It applies the current i of eq. 1 (force Kf i).
 
 Start-up (`configure`) is done by SDO with the `canopen` package (drivers.canopen_setup),
 whose network is then disconnected: the loop uses a plain python-can bus, no Notifier, no
-thread. Each tick: drain with `recv(timeout=0)` (EMCY, heartbeat, a late TPDO1), send
-RPDO1 (controlword + target) and SYNC (CiA 301 7.2.5: the drive latches the RPDO at the
-SYNC and sends the TPDO1 sampled at it), then take that TPDO1 (statusword + actual
-current). EMCY faults, a fault statusword, a lost operational state, a stale heartbeat
-or a missing TPDO1 are a fault; the driver never re-enables the drive by itself.
+thread. Each tick: drain what has arrived (EMCY, heartbeat, the TPDO1 of the previous
+SYNC), send RPDO1 (controlword + target) and SYNC (CiA 301 7.2.5: the drive latches the
+RPDO at the SYNC and sends the TPDO1 sampled at it), then take that TPDO1 (statusword +
+actual current) within `tpdo_deadline_s`, or, with `tpdo_deadline_s = 0`, at the next
+tick's drain (no wait for a CAN round trip in the tick; docs/devices.md). EMCY faults, a
+fault statusword, a lost operational state, a stale heartbeat, a missing TPDO1 or a lost
+transport are a fault; the driver never re-enables the drive by itself.
+
+On socketcand the loop reads and writes the TCP socket itself (drivers.socketcand_raw,
+preallocated buffers) instead of python-can's recv/send, unless `socketcand_raw = false`.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
 from drivers import cia402_framing as f
 from drivers.canopen_setup import DriveReport, start_up
 from drivers.config import AmplifierConfig
+from drivers.socketcand_raw import SocketcandRaw
 
 D_EMCY = "amplifier: EMCY received"
 D_FAULT_SW = "amplifier: statusword reports a fault"
@@ -31,6 +37,7 @@ D_NMT = "amplifier: drive left NMT operational"
 D_HB_AGE = "amplifier: no heartbeat from the drive within heartbeat_max_age_s"
 D_TPDO_LEN = "amplifier: TPDO1 of the wrong length (garbled, or the mapping changed)"
 D_BUS = "amplifier: CAN bus error"
+D_LOST = "amplifier: CAN transport closed (socketcand server gone)"
 D_CLOSED = "amplifier: bus not open"
 D_NOT_CONFIGURED = "amplifier: not configured"
 
@@ -81,6 +88,8 @@ class Amplifier:
         self.hb_id = f.HEARTBEAT_BASE + self.node
         self._rpdo_msg = None
         self._tcp = None
+        self._raw: SocketcandRaw | None = None
+        self._raw_made: SocketcandRaw | None = None
         self._sync_ascii = b""
         self._sync_msg = None
         self._master_hb_msg = None
@@ -117,6 +126,7 @@ class Amplifier:
         self.tpdo_count = 0
         self.missed_tpdo = 0
         self.detail = ""
+        self._on_frame_cb = self._on_frame      # bound once: no method object per tick
 
     # -- set-up (not tick-safe) ----------------------------------------------------------
     def _open_bus(self, filtered: bool) -> Any:
@@ -165,6 +175,14 @@ class Amplifier:
         # socketcand: RPDO1 and SYNC in one TCP write (one loopback wake-up of the server
         # instead of two, ~50 us on this VM); python-can's own ASCII encoder, its socket
         self._tcp = _socketcand_socket(self._bus) if self.cfg.interface == "socketcand" else None
+        self._raw = self._raw_made = None
+        if self._tcp is not None:
+            hb = self._master_hb_msg
+            self._raw_made = SocketcandRaw(self._tcp, self.rpdo_id, self._rpdo_st.size, f.SYNC_ID,
+                                           -1 if hb is None else hb.arbitration_id,
+                                           b"" if hb is None else bytes(hb.data))
+            if self.cfg.socketcand_raw:
+                self._raw = self._raw_made
         self._last_hb_s = time.perf_counter()
         self.nmt_state = rep.nmt_state
         self.statusword = rep.statusword
@@ -190,6 +208,9 @@ class Amplifier:
             from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
             self._to_ascii = convert_can_message_to_ascii_message
             self._sync_ascii = convert_can_message_to_ascii_message(self._sync_msg).encode("ascii")
+        if self._deadline_s <= 0.0 and not self._accept_late:
+            raise HalError("tpdo_deadline_s = 0 (no in-tick wait) needs tpdo_accept_late = true: the TPDO1 "
+                           "of a SYNC is taken at the next tick", code="config", device=self.device)
         if self.cfg.watchdog == "heartbeat_consumer":
             self._master_hb_msg = can.Message(arbitration_id=f.HEARTBEAT_BASE + self.cfg.master_node_id,
                                               data=bytearray((f.HB_OPERATIONAL,)), is_extended_id=False)
@@ -204,8 +225,7 @@ class Amplifier:
         if bus is None:
             return
         try:
-            self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
-            bus.send(self._sync_msg)
+            self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
             import can
             bus.send(can.Message(arbitration_id=f.NMT_ID, data=f.nmt(f.NMT_PRE_OPERATIONAL, self.node), is_extended_id=False))
         except Exception:  # noqa: BLE001
@@ -225,6 +245,50 @@ class Amplifier:
         self._rpdo_st.pack_into(msg.data, 0, controlword, target)
         bus.send(msg)
 
+    def _send_rpdo_sync(self, bus, controlword: int, target: int) -> None:
+        """RPDO1 + SYNC: the raw socketcand path in one write, else python-can's sends."""
+        raw = self._raw
+        if raw is not None:
+            self._rpdo_st.pack_into(raw.payload, 0, controlword, target)
+            raw.send_cycle()
+        else:
+            self._send_rpdo(bus, controlword, target)
+            bus.send(self._sync_msg)
+
+    def _pump(self, bus) -> None:
+        """Take in every frame waiting, without waiting (tick-safe). OSError on a lost
+        transport (raw path: EOF latches D_LOST)."""
+        raw = self._raw
+        if raw is not None:
+            raw.pump(self._on_frame)
+            if raw.lost and not self._fault_detail:
+                self._fault_detail = D_LOST
+            return
+        msg = bus.recv(0.0)
+        while msg is not None:
+            self._on_frame(msg.arbitration_id, msg.data)
+            msg = bus.recv(0.0)
+
+    def _wait_frames(self, bus, timeout_s: float) -> None:
+        """Set-up only: wait up to timeout_s for something, then take it in."""
+        raw = self._raw
+        if raw is not None:
+            select.select(self._rl, self._none, self._none, timeout_s)
+            self._pump(bus)
+            return
+        msg = bus.recv(timeout=timeout_s)
+        if msg is not None:
+            self._on_frame(msg.arbitration_id, msg.data)
+
+    def use_path(self, raw: bool, tpdo_deadline_s: float | None = None) -> None:
+        """Benchmarks only (`nctf bench drivers`): choose python-can's recv/send or the raw
+        socketcand path, and the in-tick TPDO1 wait, between ticks of one run."""
+        bus = self._require_bus()
+        self._pump(bus)
+        self._raw = self._raw_made if raw else None
+        if tpdo_deadline_s is not None:
+            self._deadline_s = tpdo_deadline_s
+
     def _emcy_text(self) -> str:
         if self.last_emcy_code < 0:
             return "no EMCY received"
@@ -237,19 +301,14 @@ class Amplifier:
         return f"statusword {f.statusword_text(self.statusword)}"
 
     def drain(self) -> None:
-        bus = self._require_bus()
-        msg = bus.recv(timeout=0.0)
-        while msg is not None:
-            self._handle(msg)
-            msg = bus.recv(timeout=0.0)
+        self._pump(self._require_bus())
 
     def _cycle_blocking(self, controlword: int, what: str) -> int:
         """One RPDO1(controlword, 0) + SYNC, wait for its TPDO1 (set-up only). Returns the
         statusword; HalError if none within step_timeout_s."""
         bus = self._require_bus()
         self.drain()
-        self._send_rpdo(bus, controlword, 0)
-        bus.send(self._sync_msg)
+        self._send_rpdo_sync(bus, controlword, 0)
         self._awaiting = True
         end = time.monotonic() + self.cfg.step_timeout_s
         while self._awaiting:
@@ -258,9 +317,10 @@ class Amplifier:
                 self._awaiting = False
                 raise HalError(f"{what}: no TPDO1 (id 0x{self.tpdo_id:03X}) answered SYNC within "
                                f"{self.cfg.step_timeout_s:g} s; {self._sw_text()}", device=self.device)
-            msg = bus.recv(timeout=left)
-            if msg is not None:
-                self._handle(msg)
+            self._wait_frames(bus, left)
+            if self._raw is not None and self._raw.lost:
+                self._awaiting = False
+                raise HalError(f"{what}: {D_LOST}", code="actuator", device=self.device)
         return self.statusword
 
     def enable_sequence(self) -> None:
@@ -305,8 +365,7 @@ class Amplifier:
         bus = self._bus
         if bus is not None:
             try:
-                self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
-                bus.send(self._sync_msg)
+                self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
             except Exception:  # noqa: BLE001 - disabling must not raise; the watchdog is the backstop
                 pass
 
@@ -338,9 +397,8 @@ class Amplifier:
         return not f.sw_fault(sw)
 
     # -- frame handler (tick-safe) ------------------------------------------------------------
-    def _handle(self, msg) -> None:
-        cob = msg.arbitration_id
-        data = msg.data
+    def _on_frame(self, cob: int, data) -> None:
+        """One received frame: id and its data bytes (a bytearray or memoryview)."""
         if cob == self.tpdo_id:
             if len(data) != self._tpdo_len:
                 if not self._fault_detail:
@@ -389,10 +447,16 @@ class Amplifier:
             self.detail = D_CLOSED
             return FAULT_ACTUATOR
         try:
-            msg = bus.recv(0.0)
-            while msg is not None:
-                self._handle(msg)
+            raw = self._raw
+            if raw is not None:
+                raw.pump(self._on_frame_cb)
+                if raw.lost and not self._fault_detail:
+                    self._fault_detail = D_LOST
+            else:
                 msg = bus.recv(0.0)
+                while msg is not None:
+                    self._on_frame(msg.arbitration_id, msg.data)
+                    msg = bus.recv(0.0)
             now = time.perf_counter()
             if self._awaiting:            # the previous SYNC's TPDO1 never came (accept_late mode)
                 self._awaiting = False
@@ -400,9 +464,9 @@ class Amplifier:
             if now - self._last_hb_s > self._hb_max_age_s and not self._fault_detail:
                 self._fault_detail = D_HB_AGE
             if self._fault_detail:
-                self._send_rpdo(bus, f.CW_SHUTDOWN, 0)
-                bus.send(self._sync_msg)
                 self.detail = self._fault_detail
+                if self._fault_detail is not D_LOST:
+                    self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
                 return FAULT_ACTUATOR
             lim = self._limit_a
             if current_a > lim:
@@ -416,8 +480,11 @@ class Amplifier:
                 target = self._target_max
             elif target < -self._target_max:
                 target = -self._target_max
-            tcp = self._tcp
-            if tcp is not None:
+            if raw is not None:
+                self._rpdo_st.pack_into(raw.payload, 0, controlword, target)
+                raw.send_cycle()
+            elif self._tcp is not None:
+                tcp = self._tcp
                 msg = self._rpdo_msg
                 self._rpdo_st.pack_into(msg.data, 0, controlword, target)
                 tcp.sendall(self._to_ascii(msg).encode("ascii") + self._sync_ascii)
@@ -428,10 +495,13 @@ class Amplifier:
                 self._master_hb_count += 1
                 if self._master_hb_count >= self._master_hb_every:
                     self._master_hb_count = 0
-                    bus.send(self._master_hb_msg)
+                    if raw is not None:
+                        raw.send_extra()
+                    else:
+                        bus.send(self._master_hb_msg)
             self._awaiting = True
-            self.tpdo_done = False
             self.deadline = now + self._deadline_s
+            self.tpdo_done = self._deadline_s <= 0.0     # 0: taken at the next tick's drain
         except Exception:  # noqa: BLE001 - a bus error is a fault, not an exception in the tick
             self.detail = D_BUS
             return FAULT_ACTUATOR
@@ -443,9 +513,18 @@ class Amplifier:
         if bus is None or self.tpdo_done:
             return
         try:
+            raw = self._raw
+            if raw is not None:
+                raw.pump(self._on_frame_cb)
+                if raw.lost:
+                    self._fault_detail = self._fault_detail or D_LOST
+                    self.tpdo_done = True
+                elif not self._awaiting:
+                    self.tpdo_done = True
+                return
             msg = bus.recv(0.0)
             while msg is not None:
-                self._handle(msg)
+                self._on_frame(msg.arbitration_id, msg.data)
                 if not self._awaiting:
                     self.tpdo_done = True
                     return

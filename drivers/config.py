@@ -40,6 +40,7 @@ class AmplifierConfig:
     bitrate: int = field(default=1_000_000, metadata=rng(10_000, 1_000_000, "bus bit rate (socketcan: set with ip link); used for the bus-load check"))
     host: str = field(default="127.0.0.1", metadata=rng(doc="socketcand server (interface socketcand only)"))
     port: int = field(default=29536, metadata=rng(1, 65535, "socketcand port"))
+    socketcand_raw: bool = field(default=True, metadata=rng(doc="socketcand: the loop reads/writes the TCP socket itself (drivers/socketcand_raw.py); false = python-can's recv/send"))
     node_id: int = field(default=1, metadata=rng(1, 127, "CANopen node id of the drive"))
     # -- identity (0x1000, 0x1018); -1 = not checked (printed in the start-up report) --------------
     eds: str = field(default="", metadata=rng(doc="the drive's EDS file: object names, PDO-mappable and size checks ('' = standard objects, sizes by SDO)"))
@@ -66,7 +67,7 @@ class AmplifierConfig:
     sdo_timeout_s: float = field(default=0.3, metadata=rng(1e-3, 10.0, "wait for one SDO answer"))
     boot_timeout_s: float = field(default=5.0, metadata=rng(0.0, 60.0, "wait for a booting drive to answer SDO"))
     step_timeout_s: float = field(default=0.1, metadata=rng(1e-3, 10.0, "wait per step of the enable sequence / for NMT operational"))
-    tpdo_deadline_s: float = field(default=300e-6, metadata=rng(0.0, 1.0, "in-tick wait for the TPDO1 of this tick's SYNC"))
+    tpdo_deadline_s: float = field(default=300e-6, metadata=rng(0.0, 1.0, "in-tick wait for the TPDO1 of this tick's SYNC (0 = none: taken at the next tick's drain, needs tpdo_accept_late)"))
     tpdo_accept_late: bool = field(default=False, metadata=rng(doc="a TPDO1 that arrives before the next tick's RPDO1 still counts"))
     tpdo_miss_tolerance: int = field(default=0, metadata=rng(0, 100, "consecutive missing TPDO1 tolerated"))
     max_bus_load: float = field(default=0.75, metadata=rng(0.01, 1.0, "refuse a mapping whose RPDO1 + SYNC + TPDO1 (+ heartbeats) per period exceed this share of the bus"))

@@ -1,14 +1,19 @@
 """Benchmark of the `hw` drivers' own cost per tick against the 400 us period of the
 paper's 2.5 kHz loop: interferometer trigger + frame over the emulator's pty and the
-RPDO1 + SYNC -> TPDO1 exchange over its socketcand transport, with the emulator in its
-own process (`nctf emulate`). Two ways of running the same drivers, measured in the
-same invocation in alternating blocks (so both see the same machine noise):
+RPDO1 + SYNC (+ TPDO1) exchange over its socketcand transport, with the emulator in its
+own process (`nctf emulate`). The ways of running the same drivers are measured in the
+same invocation in rotating blocks (so all see the same machine noise):
 
-  sequential   ("before") Interferometer.sample(), then Amplifier.exchange()
-  overlapped   ("after")  HwAxis.read() + write(): trigger, RPDO1 + SYNC, then one
-               select() on both devices (drivers/axis.py)
+  before     HwAxis.read() as at issue 10's last figure: python-can's recv/send, and the
+             tick waits for the TPDO1 answering its own SYNC (tpdo_deadline_s > 0)
+  raw-wait   the same wait, with the raw socketcand path (drivers/socketcand_raw.py)
+  after      raw path, no CAN round trip in the tick: the TPDO1 of a SYNC is taken at
+             the next tick's drain (tpdo_deadline_s = 0, tpdo_accept_late)
+  floor      no driver: one byte to a bare Python echo process on another pty, 10 back,
+             waited with select() as the driver waits (the machine's cross-process
+             round trip, what `after` cannot go below)
 
-Prints median / p99 / max per part and the ratios.
+Prints median / p99 / max per way and the ratios.
 
     nctf bench drivers --ticks 3000      (python -m tools.bench_drivers)
 """
@@ -27,6 +32,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGET_S = 400e-6
+TARGET_P99_S = 200e-6       # issue 10: driver cost per tick at p99
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,8 +52,47 @@ def _stats(arr: list[float]) -> dict[str, float]:
     return {"median_s": _pct(arr, 0.5), "p99_s": _pct(arr, 0.99), "max_s": arr[-1]}
 
 
-def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | None = None, block: int = 250) -> dict:
-    """Run the emulator as a subprocess and the drivers here; returns the figures [s]."""
+ECHO = r"""
+import os, pty, select, sys, tty
+prio = int(sys.argv[1])
+if prio:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError:
+        pass
+m, s = pty.openpty()
+tty.setraw(s)
+print(os.ttyname(s), flush=True)
+frame = b"0123456789"
+while True:
+    r, _, _ = select.select([m, 0], [], [], 1.0)
+    if 0 in r:
+        break
+    if m in r:
+        os.read(m, 64)
+        os.write(m, frame)
+"""
+
+WAYS = ("before", "raw-wait", "after", "floor")
+
+
+def _floor_tick(fd: int, rl: list[int], timeout_s: float) -> None:
+    import select
+    os.write(fd, b"P")
+    got = 0
+    end = time.perf_counter() + timeout_s
+    while got < 10:
+        left = end - time.perf_counter()
+        if left <= 0:
+            raise RuntimeError("floor: the echo process did not answer")
+        if select.select(rl, (), (), left)[0]:
+            got += len(os.read(fd, 64))
+
+
+def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | None = None, block: int = 250,
+          echo_priority: int = 20) -> dict:
+    """Run the emulator (and the floor's echo) as subprocesses and the drivers here;
+    returns the figures [s]."""
     from drivers import cia402_framing as f
     from drivers.axis import make_hw_axis
 
@@ -57,82 +102,99 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         [sys.executable, "-m", "tools.cli", "emulate", "--config", emulator_config or str(ROOT / "config" / "emulator.toml"),
          "--can-port", "0", "--control-port", "0", "--pty-link", link],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    echo = subprocess.Popen([sys.executable, "-c", ECHO, str(echo_priority)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    echo_fd = -1
     try:
         line = proc.stdout.readline()
         if not line:
             raise RuntimeError(f"nctf emulate did not start: {proc.stderr.read()}")
         ready = json.loads(line)
-        # generous timeouts: we measure the true latency, not the deadline; the mapping of
-        # config/hw-emulated.toml (vendor int32 current objects)
+        import termios
+        import tty
+        echo_fd = os.open(echo.stdout.readline().strip(), os.O_RDWR | os.O_NOCTTY)
+        tty.setraw(echo_fd)
+        termios.tcflush(echo_fd, termios.TCIOFLUSH)
+        echo_rl = [echo_fd]
+        # the mapping of config/hw-emulated.toml (vendor int32 current objects); generous
+        # timeouts: the ways that wait measure the true latency, not a deadline
+        wait_s = 5e-3
         axis = make_hw_axis({
-            "interferometer": {"port": link, "frame_timeout_s": 5e-3, "bad_frame_tolerance": 100},
+            "interferometer": {"port": link, "frame_timeout_s": wait_s, "bad_frame_tolerance": 100},
             "amplifier": {"interface": "socketcand", "host": "127.0.0.1", "port": ready["can_port"],
-                          "channel": ready["channel"], "tpdo_deadline_s": 5e-3, "step_timeout_s": 0.5,
+                          "channel": ready["channel"], "tpdo_deadline_s": wait_s, "tpdo_accept_late": True,
+                          "step_timeout_s": 0.5,
                           "rpdo1_mapping": ["0x6040", "0x2071"], "tpdo1_mapping": ["0x6041", "0x2078"],
-                          "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6, "watchdog_timeout_s": 0.1,
+                          "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6, "watchdog_timeout_s": 0.5,
                           "heartbeat_max_age_s": 2.0, "sdo_timeout_s": 0.5,
                           "tpdo_miss_tolerance": 100},
         })
         axis.configure(0.02)      # nominal period for the timeout checks; the loop below is paced at period_s
         axis.enable()
-        ifm, amp = axis.interferometer, axis.amplifier
-        times: dict[str, list[float]] = {"seq_read": [], "seq_write": [], "seq_total": [], "ovl_total": []}
+        amp = axis.amplifier
+        paths = {"before": (False, wait_s), "raw-wait": (True, wait_s), "after": (True, 0.0)}
+        times: dict[str, list[float]] = {w: [] for w in WAYS}
+        missed: dict[str, int] = {w: 0 for w in WAYS}
         perf = time.perf_counter
-        t_next = perf()
-        warm = 200
+        warm = 50
         k = 0
-        n_seq = n_ovl = 0
-        while n_seq < ticks or n_ovl < ticks:
-            sequential = (k // block) % 2 == 0
-            if sequential and n_seq >= ticks or not sequential and n_ovl >= ticks:
-                k += block - k % block
+        b = 0
+        while any(len(times[w]) < ticks for w in WAYS):
+            way = WAYS[b % len(WAYS)]
+            b += 1
+            if len(times[way]) >= ticks:
                 continue
-            t_next += period_s
-            t0 = perf()
-            if sequential:
-                c1 = ifm.sample()
-                t1 = perf()
-                c2 = amp.exchange(f.CW_ENABLE_OPERATION, 0.0)
-                t2 = perf()
-                if c1 or c2:
-                    raise RuntimeError(f"fault during the benchmark: {ifm.detail} {amp.detail}")
-            else:
-                axis.read()
-                axis.write(0.0)
-                t2 = perf()
-                if axis.fault_code:
-                    raise RuntimeError(f"fault during the benchmark: {axis.fault_detail}")
-            if k >= warm:
-                if sequential:
-                    times["seq_read"].append(t1 - t0)
-                    times["seq_write"].append(t2 - t1)
-                    times["seq_total"].append(t2 - t0)
-                    n_seq += 1
+            if way in paths:
+                time.sleep(2e-3)                  # the previous block's last frames are in
+                amp.use_path(*paths[way])
+            m0 = amp.missed_tpdo
+            arr = times[way]
+            t_next = perf()
+            for j in range(block + warm):
+                t_next += period_s
+                t0 = perf()
+                if way == "floor":
+                    _floor_tick(echo_fd, echo_rl, wait_s)
                 else:
-                    times["ovl_total"].append(t2 - t0)
-                    n_ovl += 1
-            k += 1
-            rest = t_next - perf()
-            if rest > 0:
-                time.sleep(rest)
-            else:
-                t_next = perf()   # skip missed periods, do not burst
+                    axis.read()
+                    axis.write(0.0)
+                t2 = perf()
+                if way != "floor" and axis.fault_code:
+                    raise RuntimeError(f"fault during the benchmark ({way}, tick {j} of the block): {axis.fault_detail}; "
+                                       f"{axis.amplifier._emcy_text()}, {axis.amplifier._sw_text()}")
+                if j >= warm and len(arr) < ticks:
+                    arr.append(t2 - t0)
+                k += 1
+                rest = t_next - perf()
+                if rest > 0:
+                    time.sleep(rest)
+                else:
+                    t_next = perf()   # skip missed periods, do not burst
+            missed[way] += amp.missed_tpdo - m0
         info = axis.describe()
         axis.close()
     finally:
+        if echo_fd >= 0:
+            os.close(echo_fd)
+        try:
+            echo.stdin.close()
+            echo.wait(5)
+        except (OSError, subprocess.TimeoutExpired):
+            echo.kill()
         proc.terminate()
         try:
             proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
     out = {"ticks": ticks, "period_s": period_s, "budget_s": BUDGET_S, "block": block,
-           "late_frames": info["late_frames"], "missed_tpdo": info["missed_tpdo"],
+           "late_frames": info["late_frames"], "missed_tpdo": missed,
            "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cpu, Python {platform.python_version()}"}
     for name, arr in times.items():
         out[name] = _stats(arr)
         out[name + "_over_budget"] = sum(1 for t in arr if t > BUDGET_S)
-    out["ratio_median"] = out["ovl_total"]["median_s"] / out["seq_total"]["median_s"]
-    out["ratio_p99"] = out["ovl_total"]["p99_s"] / out["seq_total"]["p99_s"]
+        out[name + "_over_target"] = sum(1 for t in arr if t > TARGET_P99_S)
+    out["ratio_median"] = out["after"]["median_s"] / out["before"]["median_s"]
+    out["ratio_p99"] = out["after"]["p99_s"] / out["before"]["p99_s"]
     return out
 
 
@@ -151,17 +213,18 @@ def run(args: argparse.Namespace) -> int:
     print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks per way at "
           f"{res['period_s'] * 1e6:.0f} us in alternating blocks of {res['block']}, driver process: {sched}, "
           f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
-    print(f"{'part':<58}{'median us':>10}{'p99 us':>10}{'max us':>10}{'> budget':>10}")
-    labels = {"seq_read": "before: read = trigger + frame over the pty",
-              "seq_write": "before: write = RPDO1 + SYNC -> TPDO1 over socketcand",
-              "seq_total": "before: driver cost per tick (sequential)",
-              "ovl_total": "after: driver cost per tick (overlapped)"}
+    print(f"{'way':<72}{'median us':>10}{'p99 us':>10}{'max us':>10}{'> 200 us':>10}{'> 400 us':>10}")
+    labels = {"before": "before: python-can recv/send, TPDO1 of this SYNC waited in the tick",
+              "raw-wait": "raw socketcand path, TPDO1 of this SYNC waited in the tick",
+              "after": "after: raw path, TPDO1 taken at the next tick (no CAN round trip)",
+              "floor": "floor: bare pty round trip to an echo process (no driver)"}
     for key, label in labels.items():
         r = res[key]
-        print(f"{label:<58}{r['median_s'] * 1e6:>10.0f}{r['p99_s'] * 1e6:>10.0f}{r['max_s'] * 1e6:>10.0f}"
-              f"{res[key + '_over_budget']:>10}")
-    print(f"after / before: median {res['ratio_median']:.2f}, p99 {res['ratio_p99']:.2f}; budget "
-          f"{res['budget_s'] * 1e6:.0f} us; late frames {res['late_frames']}, missed TPDO1 {res['missed_tpdo']}")
+        print(f"{label:<72}{r['median_s'] * 1e6:>10.0f}{r['p99_s'] * 1e6:>10.0f}{r['max_s'] * 1e6:>10.0f}"
+              f"{res[key + '_over_target']:>10}{res[key + '_over_budget']:>10}")
+    print(f"after / before: median {res['ratio_median']:.2f}, p99 {res['ratio_p99']:.2f}; target p99 "
+          f"{TARGET_P99_S * 1e6:.0f} us, budget {res['budget_s'] * 1e6:.0f} us; late frames {res['late_frames']}, "
+          f"TPDO1 not in by the next tick: {res['missed_tpdo']}")
     if args.json:
         print(json.dumps(res))
     return 0
