@@ -308,6 +308,15 @@ class Amplifier:
         statusword; HalError if none within step_timeout_s."""
         bus = self._require_bus()
         self.drain()
+        if self._master_hb_msg is not None:
+            # the drive's heartbeat consumer starts monitoring at the first master heartbeat
+            # it hears (CiA 301 7.2.8.3.2): send one with every step, so the watchdog is
+            # armed before operation enabled, not up to master_heartbeat_s after it
+            if self._raw is not None:
+                self._raw.send_extra()
+            else:
+                bus.send(self._master_hb_msg)
+            self._master_hb_count = 0
         self._send_rpdo_sync(bus, controlword, 0)
         self._awaiting = True
         end = time.monotonic() + self.cfg.step_timeout_s

@@ -150,6 +150,8 @@ class CanopenDrive:
         self.tpdo_count = 0
         self.sync_count = 0
         self.emcy_sent: list[int] = []          # codes, for tests and `status`
+        #: (EMCY code, time of the trip, time of the last RPDO1 / master heartbeat heard), monotonic s
+        self.watchdog_trips: list[tuple[int, float, float]] = []
         self.last_rpdo_cw: int | None = None
         self.last_rpdo_target_a: float | None = None
         self.bootups = 0
@@ -367,6 +369,9 @@ class CanopenDrive:
 
     def _connection_lost(self, now: float, code: int) -> None:
         """0x6007 abort connection option code: 0 none, 1 fault, 2 disable voltage, 3 quick stop."""
+        self.watchdog_trips.append((code, now, self.last_rpdo_s if code == f.EMCY_RPDO_TIMEOUT else self.last_master_hb_s))
+        if len(self.watchdog_trips) > 16:
+            del self.watchdog_trips[:8]
         self._send_emcy(code, f.ERR_REG_COMMUNICATION)
         option = self.value(f.OD_ABORT_CONNECTION)
         if option == 1:

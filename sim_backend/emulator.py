@@ -308,6 +308,8 @@ class Emulator:
                 "fault_code": d.fault_code, "rpdo_count": d.rpdo_count, "tpdo_count": d.tpdo_count,
                 "sync_count": d.sync_count, "bootups": d.bootups, "sdo_downloads": d.sdo_downloads,
                 "nmt_commands": d.nmt_commands, "emcy_sent": list(d.emcy_sent),
+                "watchdog_trips": [list(t) for t in d.watchdog_trips], "monotonic_s": time.monotonic(),
+                "last_rpdo_s": d.last_rpdo_s, "last_master_heartbeat_s": d.last_master_hb_s,
                 "last_rpdo_controlword": d.last_rpdo_cw, "last_rpdo_current_a": d.last_rpdo_target_a,
                 "mode": d.value(0x6060), "heartbeat_ms": d.value(0x1017),
                 "rpdo_event_timer_ms": d.rpdo.event_timer_ms, "heartbeat_consumer": d.value(0x1016, 1),
