@@ -111,6 +111,8 @@ class ControlLoop:
                 x = axis.read()
             except OSError as exc:               # the transport is gone (broken pipe, closed port)
                 sup.trip(FAULT_SENSOR, _device_detail("interferometer", exc))
+                axis.note_lost(FAULT_SENSOR, sup.fault_detail if sup.fault_code == FAULT_SENSOR
+                               else _device_detail("interferometer", exc))
                 x = self.x_m
             if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
                 sup.trip(FAULT_SENSOR, _D_NONFINITE)
@@ -132,6 +134,8 @@ class ControlLoop:
                 axis.write(i)
             except OSError as exc:
                 sup.trip(FAULT_ACTUATOR, _device_detail("amplifier", exc))
+                axis.note_lost(FAULT_ACTUATOR, sup.fault_detail if sup.fault_code == FAULT_ACTUATOR
+                               else _device_detail("amplifier", exc))
                 i = 0.0
             if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
                 # the actuator reported a fault in this write (EMCY, fault statusword,

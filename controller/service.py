@@ -495,11 +495,12 @@ class Service:
             now = wait(deadline)
             # -- critical section: overrun policy, the tick ---------------------------
             skipped = 0
+            stalled = False
             if now - deadline >= T:           # its whole period has passed: skip, do not burst
                 if now - deadline > self.wake_late_max_ns:
                     self.wake_late_max_ns = now - deadline
                 if now - deadline > stall_ns:  # a stall, not an overrun: fault in this tick
-                    self._stall(now - deadline)
+                    stalled = self._stall(now - deadline)
                 k, skipped = schedule(k, now, t0, T)
                 deadline = t0 + k * T
                 sup.note_overrun(k * period_s)
@@ -507,6 +508,8 @@ class Service:
             tick(k, late_s, 0.0, skipped if skipped <= max_catch_up else 0)
             c_s = (now_ns() - now) * 1e-9
             j = (rec.count - 1) % cap
+            if stalled and self.axis.lost_code != FAULT_NONE:
+                self._stall_was_lost_transport(flags_arr, j)
             comp_arr[j] = c_s
             # -- after write(): bookkeeping, telemetry, commands ------------------------
             if skipped:
@@ -539,13 +542,28 @@ class Service:
             if n_run % summary_every == 0 and self._summary_overruns:
                 self._overrun_summary()
 
-    def _stall(self, late_ns: int) -> None:
+    def _stall(self, late_ns: int) -> bool:
         """One wake-up later than max_stall_s: the drive has held a stale current that
-        long. While active that is a fault before this tick runs (zero current now)."""
+        long. While active that is a fault before this tick runs (zero current now).
+        True if it tripped."""
         self.stalls += 1
         if self.axis.state == ACTIVE and self.supervisor.fault_code == FAULT_NONE:
             self.supervisor.trip(FAULT_STALL, f"loop stalled {late_ns * 1e-6:.1f} ms "
                                               f"(> max_stall_s {self.cfg.rt.max_stall_s * 1e3:g} ms)")
+            return True
+        return False
+
+    def _stall_was_lost_transport(self, flags_arr: Any, j: int) -> None:
+        """The tick right after the stall found a device's transport gone (EOF, reset,
+        closed port): the loop stalled because the device went away (e.g. a write to a
+        pty whose other end is being closed waits in the kernel for the hang-up), so the
+        fault is that device's (sensor / actuator), with the stall in its detail."""
+        sup = self.supervisor
+        stall_detail = sup.fault_detail
+        if sup.reclassify_stall(self.axis.lost_code, f"{self.axis.lost_detail} ({stall_detail})"):
+            flags_arr[j] = (int(flags_arr[j]) & ~0xFF00) | (sup.fault_code << 8)   # this tick's record too
+            self.log.warning("stall_was_lost_transport", fault=FAULT_NAMES.get(sup.fault_code, "?"),
+                             detail=sup.fault_detail)
 
     def rebase_clock(self) -> None:
         """Make the next tick due one period from now, keeping the tick index (after

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from hal.config import rng
 from hal.errors import (FAULT_CURRENT, FAULT_ESTOP, FAULT_FOLLOWING, FAULT_INTERNAL, FAULT_NONE, FAULT_OVERRUN,
-                        FAULT_TRAVEL)
+                        FAULT_STALL, FAULT_TRAVEL)
 from hal.interfaces import ACTIVE, Axis
 
 
@@ -60,6 +60,18 @@ class Supervisor:
             self.fault_detail = detail
         self.axis.disable()
         self.axis.set_fault(code, detail)
+
+    def reclassify_stall(self, code: int, detail: str) -> bool:
+        """A stall fault whose cause was a device transport going away (seen in the tick
+        after the late wake-up): the fault is that device's, the stall is its symptom.
+        The axis is already safe. True if it changed the fault."""
+        if self.fault_code != FAULT_STALL:
+            return False
+        self.fault_code = code
+        self.fault_detail = detail
+        self.axis.fault_code = code
+        self.axis.fault_detail = detail
+        return True
 
     def estop(self) -> None:
         """Operator emergency stop: disable at once and latch FAULT_ESTOP."""

@@ -21,9 +21,11 @@ from typing import Any
 from hal.errors import FAULT_NONE, HalError
 from hal.interfaces import ACTIVE, UNCONFIGURED, Axis
 from drivers import cia402_framing as f
-from drivers.amplifier import Amplifier
+from drivers.amplifier import D_BUS, D_LOST, Amplifier
+from drivers.amplifier import D_CLOSED as D_AMP_CLOSED
 from drivers.config import HwConfig, hw_config
-from drivers.interferometer import Interferometer
+from drivers.interferometer import D_IO, Interferometer
+from drivers.interferometer import D_CLOSED as D_IFM_CLOSED
 
 _VIRTUAL_POLL_S = 20e-6     # a bus without a descriptor (python-can virtual): poll this often
 
@@ -154,8 +156,12 @@ class HwAxis(Axis):
             acode = amp.finish()
         if icode != FAULT_NONE:
             self.set_fault(icode, ifm.detail)
+            if ifm.detail is D_IO or ifm.detail is D_IFM_CLOSED:
+                self.note_lost(icode, ifm.detail)
         if acode != FAULT_NONE:
             self.set_fault(acode, amp.detail)
+            if amp.detail is D_LOST or amp.detail is D_BUS or amp.detail is D_AMP_CLOSED:
+                self.note_lost(acode, amp.detail)
             amp.disable()
         return ifm.position_m
 

@@ -74,6 +74,8 @@ class Axis(ABC):
         if self._reset():
             self.fault_code = FAULT_NONE
             self.fault_detail = ""
+            self.lost_code = FAULT_NONE
+            self.lost_detail = ""
             self.state = INACTIVE
             return True
         return False
@@ -85,6 +87,19 @@ class Axis(ABC):
             self._close()
         finally:
             self.state = UNCONFIGURED
+
+    #: a device's transport seen gone in the last read()/write() (closed port, EOF,
+    #: connection reset): FAULT_SENSOR / FAULT_ACTUATOR and the detail, else FAULT_NONE.
+    #: Kept apart from fault_code (first fault wins) so the service can name the cause
+    #: of a stall that the lost transport itself caused.
+    lost_code = FAULT_NONE
+    lost_detail = ""
+
+    def note_lost(self, code: int, detail: str) -> None:
+        """A device's transport is gone (tick-safe)."""
+        if self.lost_code == FAULT_NONE:
+            self.lost_code = code
+            self.lost_detail = detail
 
     def set_fault(self, code: int, detail: str) -> None:
         """Latch a fault (tick-safe: no allocation when `detail` is a constant)."""

@@ -158,6 +158,37 @@ def test_a_lost_interferometer_transport_is_a_sensor_fault():
     assert h.svc.axis.stage.applied_current_a == 0.0
 
 
+@pytest.mark.parametrize("side", ["read", "write"])
+def test_a_stall_caused_by_a_transport_going_away_is_that_devices_fault(side):
+    """Killing the device emulator can block the core in the kernel (a write to a pty
+    whose master is being closed waits for the hang-up) and the next wake-up is a stall;
+    the tick right after finds the transport gone. The fault is the device's (sensor /
+    actuator, zero current), the stall is named in its detail; a stall with the devices
+    still there stays a stall (test above)."""
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"max_stall_s": 10e-3, "overrun_fault_count": 1000})
+    fl = FlakyTransport(h.svc.axis).install()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    ok(h.cmd("sine", amplitude=0.2e-3, frequency=1.0))
+    h.ticks(50)
+    clock.add_lateness(clock._waits + 5, 45e-3)          # a wake-up 45 ms late ...
+    h.ticks(5)
+    if side == "read":                                   # ... and in its tick the transport is gone
+        fl.read_broken = True
+    else:
+        fl.broken = True
+    h.ticks(20)
+    st = ok(h.cmd("status"))
+    want = "sensor" if side == "read" else "actuator"
+    assert st["state"] == "fault" and st["fault"] == want, st
+    assert "stalled 45.0 ms" in st["fault_detail"] and st["stalls"] == 1, st["fault_detail"]
+    assert h.svc.axis.stage.applied_current_a == 0.0 and h.svc.loop.current_a == 0.0
+    tr = h.trace()
+    j = int(np.flatnonzero(tr["flags"] & FLAG_FAULT)[0])
+    assert np.all(tr["i"][j:] == 0.0) and np.all((tr["flags"][j:] >> 8) & 0xFF == (1 if side == "read" else 3))
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 3.0])
 def test_a_non_finite_or_absurd_reading_is_a_sensor_fault_in_the_same_tick(bad):
     h = Harness()

@@ -13,7 +13,9 @@ same invocation in rotating blocks (so all see the same machine noise):
              waited with select() as the driver waits (the machine's cross-process
              round trip, what `after` cannot go below)
 
-Prints median / p99 / max per way and the ratios.
+Prints median / p99 / max of the wall time per tick (the driver cost) per way, the
+driver thread's own CPU time per tick (time.thread_time: its share, less noisy than the
+waits), and the ratios.
 
     nctf bench drivers --ticks 3000      (python -m tools.bench_drivers)
 """
@@ -134,6 +136,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         amp = axis.amplifier
         paths = {"before": (False, wait_s), "raw-wait": (True, wait_s), "after": (True, 0.0)}
         times: dict[str, list[float]] = {w: [] for w in WAYS}
+        cpu: dict[str, list[float]] = {w: [] for w in WAYS}     # this thread's CPU time per tick
         missed: dict[str, int] = {w: 0 for w in WAYS}
         perf = time.perf_counter
         warm = 50
@@ -149,9 +152,12 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
                 amp.use_path(*paths[way])
             m0 = amp.missed_tpdo
             arr = times[way]
+            carr = cpu[way]
+            cpu_now = time.thread_time
             t_next = perf()
             for j in range(block + warm):
                 t_next += period_s
+                c0 = cpu_now()
                 t0 = perf()
                 if way == "floor":
                     _floor_tick(echo_fd, echo_rl, wait_s)
@@ -159,11 +165,13 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
                     axis.read()
                     axis.write(0.0)
                 t2 = perf()
+                c2 = cpu_now()
                 if way != "floor" and axis.fault_code:
                     raise RuntimeError(f"fault during the benchmark ({way}, tick {j} of the block): {axis.fault_detail}; "
                                        f"{axis.amplifier._emcy_text()}, {axis.amplifier._sw_text()}")
                 if j >= warm and len(arr) < ticks:
                     arr.append(t2 - t0)
+                    carr.append(c2 - c0)
                 k += 1
                 rest = t_next - perf()
                 if rest > 0:
@@ -193,6 +201,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         out[name] = _stats(arr)
         out[name + "_over_budget"] = sum(1 for t in arr if t > BUDGET_S)
         out[name + "_over_target"] = sum(1 for t in arr if t > TARGET_P99_S)
+        out[name + "_cpu"] = _stats(cpu[name])
     out["ratio_median"] = out["after"]["median_s"] / out["before"]["median_s"]
     out["ratio_p99"] = out["after"]["p99_s"] / out["before"]["p99_s"]
     return out
@@ -213,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"hw drivers against `nctf emulate` ({res['machine']}), {res['ticks']} ticks per way at "
           f"{res['period_s'] * 1e6:.0f} us in alternating blocks of {res['block']}, driver process: {sched}, "
           f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
-    print(f"{'way':<72}{'median us':>10}{'p99 us':>10}{'max us':>10}{'> 200 us':>10}{'> 400 us':>10}")
+    print(f"{'way':<72}{'median us':>10}{'p99 us':>10}{'max us':>10}{'> 200 us':>10}{'> 400 us':>10}"
+          f"{'CPU med us':>12}")
     labels = {"before": "before: python-can recv/send, TPDO1 of this SYNC waited in the tick",
               "raw-wait": "raw socketcand path, TPDO1 of this SYNC waited in the tick",
               "after": "after: raw path, TPDO1 taken at the next tick (no CAN round trip)",
@@ -221,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
     for key, label in labels.items():
         r = res[key]
         print(f"{label:<72}{r['median_s'] * 1e6:>10.0f}{r['p99_s'] * 1e6:>10.0f}{r['max_s'] * 1e6:>10.0f}"
-              f"{res[key + '_over_target']:>10}{res[key + '_over_budget']:>10}")
+              f"{res[key + '_over_target']:>10}{res[key + '_over_budget']:>10}"
+              f"{res[key + '_cpu']['median_s'] * 1e6:>12.0f}")
     print(f"after / before: median {res['ratio_median']:.2f}, p99 {res['ratio_p99']:.2f}; target p99 "
           f"{TARGET_P99_S * 1e6:.0f} us, budget {res['budget_s'] * 1e6:.0f} us; late frames {res['late_frames']}, "
           f"TPDO1 not in by the next tick: {res['missed_tpdo']}")
