@@ -308,6 +308,13 @@ class Amplifier:
         statusword; HalError if none within step_timeout_s."""
         bus = self._require_bus()
         self.drain()
+        if self._awaiting:
+            # the TPDO1 of the last tick's SYNC is still on its way (tpdo_deadline_s = 0 or
+            # accept_late): take it first, or it would be read as the answer to this SYNC
+            end = time.monotonic() + self.cfg.step_timeout_s
+            while self._awaiting and time.monotonic() < end and not (self._raw is not None and self._raw.lost):
+                self._wait_frames(bus, end - time.monotonic())
+            self._awaiting = False
         if self._master_hb_msg is not None:
             # the drive's heartbeat consumer starts monitoring at the first master heartbeat
             # it hears (CiA 301 7.2.8.3.2): send one with every step, so the watchdog is

@@ -124,8 +124,8 @@ def test_the_drive_disables_itself_when_the_master_stops(emulator, watchdog, opt
         n_trips = len(st["watchdog_trips"])
         os.kill(drv.pid, stop)
         t_stop = time.monotonic()
-        st = wait_for(lambda: (s := emu_status(ctl))["drive_state"] != "operation enabled" and s, 5,
-                      "the drive's watchdog")
+        final = "fault" if option == 1 else "switch on disabled"     # (via fault reaction active, 1 ms)
+        st = wait_for(lambda: (s := emu_status(ctl))["drive_state"] == final and s, 5, "the drive's watchdog")
         assert st["applied_current_a"] == 0.0, st
         assert st["drive_state"] == ("fault" if option == 1 else "switch on disabled"), st
         code = f.EMCY_RPDO_TIMEOUT if watchdog == "rpdo_event_timer" else f.EMCY_HEARTBEAT
