@@ -160,7 +160,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
                 c0 = cpu_now()
                 t0 = perf()
                 if way == "floor":
-                    _floor_tick(echo_fd, echo_rl, wait_s)
+                    _floor_tick(echo_fd, echo_rl, 0.1)     # a late answer is measured, not refused
                 else:
                     axis.read()
                     axis.write(0.0)
