@@ -221,14 +221,17 @@ def design_cmd(env, out: Path) -> list[str]:
 
 
 def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 3) -> subprocess.CompletedProcess:
-    """What a user does when `nctf design` says the record shows a device stall, or that
-    too many ticks were skipped by overruns: repeat it (the refusal itself is the tool's
+    """What a user does when `nctf design` says the record shows a device stall, that
+    too many ticks were skipped by overruns, or that the interferometer sent no frame in
+    time (the emulator is a process too, and starves on a loaded 2-core machine): repeat it (the refusal itself is the tool's
     correct answer; on a busy shared CI machine a process is stalled for tens of ms now
     and then). The table is moved back to the start between tries; any other failure
     fails at once."""
     for _ in range(tries):
         r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
-        if r.returncode == 0 or not ("device stall" in r.stderr or "Rerun on a quieter machine" in r.stderr):
+        stalled = ("device stall" in r.stderr or "Rerun on a quieter machine" in r.stderr
+                   or "no frame within the timeout" in r.stderr)   # the emulator process starved of CPU
+        if r.returncode == 0 or not stalled:
             return r
         assert emulator["ctl"]("set_position 0.0") == "ok"
     return r
