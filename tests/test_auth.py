@@ -248,6 +248,10 @@ def test_no_key_a_wrong_key_an_unknown_key_a_revoked_key_get_nothing(tmp_path):
             "no key": (raw_dealer(ctx, srv.command), None),
             "wrong server key": (raw_dealer(ctx, srv.command, keys.client("alice"), wrong_server),
                                  CurveKeys(keys.client("alice").public, keys.client("alice").secret, wrong_server)),
+            "alice's public key without her secret": (
+                raw_dealer(ctx, srv.command, CurveKeys(keys.client("alice").public, keys.client("mallory").secret,
+                                                       keys.server_pub)),
+                CurveKeys(keys.client("alice").public, keys.client("mallory").secret, keys.server_pub)),
             "unknown key": (raw_dealer(ctx, srv.command, keys.client("mallory")), keys.client("mallory")),
             "revoked key": (raw_dealer(ctx, srv.command, keys.client("rev")), keys.client("rev")),
         }
