@@ -151,13 +151,22 @@ class FrontChannel:
         self.pull.close(0)
 
 
+LAUNCHER_PID_ENV = "NCTF_LAUNCHER_PID"
+
+
 def die_with_parent(sig: int = 15) -> None:
     """Linux: get `sig` (SIGTERM) when the launcher dies, even by SIGKILL, so that the
-    core disables the amplifier and the front-end closes its ports (PR_SET_PDEATHSIG)."""
+    core disables the amplifier and the front-end closes its ports (PR_SET_PDEATHSIG).
+    A launcher that died before this call sends nothing: then the parent is no longer
+    the launcher whose pid is in NCTF_LAUNCHER_PID, and this process exits at once
+    (seen: a front-end restarted just as its launcher was killed lived on as an orphan)."""
     try:
         import ctypes
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, sig, 0, 0, 0)        # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         pass
+    want = os.environ.get(LAUNCHER_PID_ENV)
+    if want and want.isdigit() and os.getppid() != int(want):
+        raise SystemExit(1)
 

@@ -122,6 +122,9 @@ class Client:
     def _dealer(self) -> zmq.Socket:
         s = self.ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
+        # a DEALER with no live connection (the service not up, or a refused CURVE
+        # handshake) blocks in send: bound it, so that a request fails with ServiceTimeout
+        s.setsockopt(zmq.SNDTIMEO, max(1, int(self.timeout_s * 1000)))
         if self.keys is not None:
             self.keys.apply(s)
         s.connect(self.command_endpoint)
@@ -153,19 +156,28 @@ class Client:
     def request_raw(self, payload: bytes, rid: Any = None) -> dict[str, Any]:
         """Send raw bytes as a request; return the reply map (tests of bad input)."""
         assert self.sock is not None
-        self.sock.send(payload)
+        try:
+            self.sock.send(payload)
+        except zmq.Again:
+            self._reconnect()
+            raise ServiceTimeout(f"no connection to {self.command_endpoint} within {self.timeout_s} s "
+                                 f"(not running, or it refused this client's key)") from None
         deadline = time.monotonic() + self.timeout_s
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
-                # the DEALER may hold a late reply: reconnect so it cannot be mistaken later
-                self.sock.close(0)
-                self.sock = None
-                self.connect()
+                self._reconnect()
                 raise ServiceTimeout(f"no reply from {self.command_endpoint} within {self.timeout_s} s")
             reply = P.unpack(self.sock.recv())
             if rid is None or reply.get("id") == rid:
                 return reply
+
+    def _reconnect(self) -> None:
+        """The DEALER may hold a late reply: a new socket, so it cannot be mistaken later."""
+        if self.sock is not None:
+            self.sock.close(0)
+        self.sock = None
+        self.connect()
 
     def ping(self) -> dict[str, Any]:
         return self.request("ping")
@@ -213,8 +225,11 @@ class Client:
             s = self._dealer()
             try:
                 while not done.wait(period_s):
-                    s.send(P.pack({"cmd": "ping"}))
-                    if s.poll(int(self.timeout_s * 1000)):
+                    try:
+                        s.send(P.pack({"cmd": "ping"}), zmq.NOBLOCK)
+                    except zmq.Again:
+                        continue                      # no connection now: the lease may lapse, as it should
+                    while s.poll(0):
                         s.recv()
             finally:
                 s.close(0)

@@ -162,4 +162,5 @@ def _wait(p: subprocess.Popen | None, timeout_s: float) -> int:
 
 def serve(config: str, **kw: Any) -> int:
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    os.environ[C.LAUNCHER_PID_ENV] = str(os.getpid())     # the children check they still have this parent
     return Launcher(config, **kw).run()

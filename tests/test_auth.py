@@ -259,6 +259,11 @@ def test_no_key_a_wrong_key_an_unknown_key_a_revoked_key_get_nothing(tmp_path):
             for req in ({"cmd": "enable"}, {"cmd": "estop"}, {"cmd": "status"}):
                 assert no_reply(sock, req), f"{what}: {req} was answered"
             assert no_telemetry(ctx, srv.telemetry, k), f"{what}: got telemetry"
+        # the client library says so in its timeout instead of hanging in send
+        with Client(srv.command, srv.telemetry, timeout_s=2, keys=keys.client("mallory")) as m:
+            for _ in range(2):
+                with pytest.raises(ServiceTimeout):
+                    m.status()
         with Client(srv.command, srv.telemetry, timeout_s=10, keys=keys.client("alice")) as alice:
             after = alice.status()
         # nothing reached the front-end's request handling, nothing reached the core
