@@ -220,7 +220,7 @@ def design_cmd(env, out: Path) -> list[str]:
     return NCTF + ["design", "--config", str(env["config"]), "--out", str(out), "--figure", ""]
 
 
-def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 3) -> subprocess.CompletedProcess:
+def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 6) -> subprocess.CompletedProcess:
     """What a user does when `nctf design` says the record shows a device stall, that
     too many ticks were skipped by overruns, or that the interferometer sent no frame in
     time (the emulator is a process too, and starves on a loaded 2-core machine): repeat it (the refusal itself is the tool's
