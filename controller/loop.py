@@ -11,6 +11,8 @@ is deterministic for a given plant seed.
 
 from __future__ import annotations
 
+import time
+
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis
 
@@ -34,6 +36,7 @@ class ControlLoop:
         self.xr_m = 0.0      # last reference
         self.current_a = 0.0 # last current written
         self.k = -1          # last tick index run
+        self.read_ns = 0     # how long the last tick's axis.read() took (the device exchange) [ns]
         self.error: BaseException | None = None   # the exception an internal fault came from
         #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
         self._skip = getattr(axis, "skip", None)
@@ -107,11 +110,13 @@ class ControlLoop:
         try:
             if skipped > 0 and self._skip is not None:
                 self._skip(skipped)              # a simulated stage lives through the missed periods too
+            t_read = _monotonic_ns()
             try:
                 x = axis.read()
             except OSError as exc:               # the transport is gone (broken pipe, closed port)
                 sup.trip(FAULT_SENSOR, _device_detail("interferometer", exc))
                 x = self.x_m
+            self.read_ns = _monotonic_ns() - t_read
             if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
                 sup.trip(FAULT_SENSOR, _D_NONFINITE)
                 x = self.x_m
@@ -156,6 +161,8 @@ class ControlLoop:
         self.k = k
         return i
 
+
+_monotonic_ns = time.monotonic_ns   # the clock of controller.rt
 
 #: beyond this a reading is not a position on any stage (and NaN fails the test too)
 _X_MAX_M = 1.0

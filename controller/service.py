@@ -37,6 +37,9 @@ from controller.trajectory import Buffered, Hold, Move, Sine, Step, spline_coeff
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
+#: what an overrun came from (Service._note_cause)
+OVERRUN_CAUSES = ("wake", "read", "tick", "after")
+
 EXIT_OK = 0
 EXIT_TICK_EXCEPTION = 70   # EX_SOFTWARE
 
@@ -157,6 +160,9 @@ class Service:
         self.max_stall_ticks = max(1, int(cfg.rt.max_stall_s / self.period_s))
         self.stalls = 0
         self.wake_late_max_ns = 0     # the latest wake-up seen, before the skip [ns]
+        # what each overrun came from (status "overrun_causes"): cause -> [overruns,
+        # skipped periods, longest part ns]; see _note_cause
+        self.overrun_causes: dict[str, list[int]] = {c: [0, 0, 0] for c in OVERRUN_CAUSES}
         # the channel to the front-end (None: in-process)
         self.channel = channel
         self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
@@ -200,6 +206,7 @@ class Service:
             "events_dropped": ch.dropped[b"evt"] if ch else 0,
             "status_dropped": ch.dropped[b"sta"] if ch else 0,
             "logs_dropped": ch.dropped[b"log"] if ch else 0,
+            "overrun_causes": {c: list(v) for c, v in self.overrun_causes.items()},
             "stalls": self.stalls, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
             "frontend_losses": self.frontend_losses,
             "requests": self.requests,
@@ -490,8 +497,13 @@ class Service:
         n_run = self.ticks_run
         if limit >= 0:
             limit += n_run
+        loop = self.loop
+        note_cause = self._note_cause
+        t_tick_end = t_idle = now_ns()
+        prev_read = prev_tick = 0
         while not self.stop_requested and n_run != limit:
             deadline = t0 + k * T
+            t_idle = now_ns()                 # the previous period's work ends here
             now = wait(deadline)
             # -- critical section: overrun policy, the tick ---------------------------
             skipped = 0
@@ -501,11 +513,15 @@ class Service:
                 if now - deadline > stall_ns:  # a stall, not an overrun: fault in this tick
                     self._stall(now - deadline)
                 k, skipped = schedule(k, now, t0, T)
+                note_cause(now, deadline, t_idle, prev_read, prev_tick, t_idle - t_tick_end, skipped)
                 deadline = t0 + k * T
                 sup.note_overrun(k * period_s)
             late_s = (now - deadline) * 1e-9
             tick(k, late_s, 0.0, skipped if skipped <= max_catch_up else 0)
-            c_s = (now_ns() - now) * 1e-9
+            t_tick_end = now_ns()
+            prev_read = loop.read_ns
+            prev_tick = t_tick_end - now
+            c_s = prev_tick * 1e-9
             j = (rec.count - 1) % cap
             comp_arr[j] = c_s
             # -- after write(): bookkeeping, telemetry, commands ------------------------
@@ -538,6 +554,34 @@ class Service:
                     self._watch_frontend(now)
             if n_run % summary_every == 0 and self._summary_overruns:
                 self._overrun_summary()
+
+    def _note_cause(self, now: int, deadline: int, t_idle: int, read_ns: int, tick_ns: int, after_ns: int,
+                    skipped: int) -> None:
+        """Say what an overrun (a wake-up at `now`, a period or more after `deadline`)
+        came from: the larger of the two parts of the lateness decides. "wake": the
+        previous period's work was done by `t_idle`, the thread ran again only later
+        (the sleep overshot, or the CPU was taken: another thread, the hypervisor).
+        Otherwise the previous period's work itself ran into this one, by its longest
+        part: "read" (axis.read(), the device exchange: waiting on a late frame or
+        being descheduled inside it), "tick" (the law, supervisor, write, recorder) or
+        "after" (telemetry, status, commands from the front-end)."""
+        work = t_idle - deadline
+        wake = now - (t_idle if work > 0 else deadline)
+        if wake >= work:
+            cause, part = "wake", wake
+        else:
+            rest = tick_ns - read_ns
+            if read_ns >= rest and read_ns >= after_ns:
+                cause, part = "read", read_ns
+            elif rest >= after_ns:
+                cause, part = "tick", rest
+            else:
+                cause, part = "after", after_ns
+        c = self.overrun_causes[cause]
+        c[0] += 1
+        c[1] += skipped
+        if part > c[2]:
+            c[2] = part
 
     def _stall(self, late_ns: int) -> None:
         """One wake-up later than max_stall_s: the drive has held a stale current that

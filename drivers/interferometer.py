@@ -204,22 +204,51 @@ class Interferometer:
             raise HalError("port not open", device=self.device)
 
     # -- hot path --------------------------------------------------------------------
-    # sample() = trigger() + wait/receive() until done + finish(). HwAxis calls the parts
-    # itself to overlap this round trip with the amplifier's (one select on both).
+    # sample() = trigger() + poll() until done or the deadline + finish(). HwAxis calls
+    # the parts itself to overlap this round trip with the amplifier's.
+    #
+    # The port is never select()ed or poll()ed in the tick: for a tty, Linux's n_tty_poll
+    # (and a read that finds nothing) first waits, uninterruptibly and past any timeout,
+    # for the kernel worker that moves received bytes into the line discipline
+    # (flush_to_ldisc on the unbound workqueue, an ordinary SCHED_OTHER kworker). Any
+    # process on the machine can delay that worker by ms; the SCHED_FIFO loop then sat
+    # in D state inside read() (measured on the emulated stage with perf sched_switch:
+    # 4326 switch-outs in 4 s all in n_tty_poll -> __flush_work, gaps up to 6.5 ms, each
+    # an overrun; docs/benchmarks.md). FIONREAD does not wait for the worker, so the loop
+    # asks it every POLL_S until the frame is there or the deadline has passed: a frame
+    # that the kernel delivers late is a late frame (counted, tolerated up to
+    # bad_frame_tolerance), never a late loop.
+    POLL_S = 20e-6
+
     def sample(self) -> int:
         """Trigger, read one frame; returns a FAULT_* code (tick-safe)."""
         if not self.trigger():
             return self.finish()
         perf = time.perf_counter
-        rl, none = self._rl, self._none
-        while not self.done:
+        sleep = time.sleep
+        step = self.POLL_S
+        while True:
+            self.poll()
+            if self.done:
+                break
             remaining = self.deadline - perf()
             if remaining <= 0.0:
                 break
-            r, _, _ = select.select(rl, none, none, remaining)
-            if r:
-                self.receive()
+            sleep(remaining if remaining < step else step)
         return self.finish()
+
+    def poll(self) -> None:
+        """Take in what the line discipline holds now, without waiting (FIONREAD, then
+        read only if there is something): never blocks on the kernel's tty worker."""
+        if self.done:
+            return
+        try:
+            fcntl.ioctl(self._fd, termios.FIONREAD, self._inq, True)
+        except OSError:
+            self._io_error()
+            return
+        if self._inq[0] > 0:
+            self.receive()
 
     def trigger(self) -> bool:
         """Take in late answers, write one 'P' and arm the deadline. False on an I/O error

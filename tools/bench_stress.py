@@ -69,6 +69,7 @@ class Stack:
         ev = self.wait_event("listening", 60)
         self.command, self.telemetry = ev["command"], ev["telemetry"]
         self.core_pid = self.wait_event("core_started", 5)["pid"]
+        self.frontend_pid = self.wait_event("frontend_started", 5)["pid"]
 
     def _sim_config(self) -> Path:
         text = (ROOT / "config" / "sim.toml").read_text()
@@ -133,6 +134,40 @@ class Stack:
             self.emu.kill()
             self.emu.wait(10)
         return rc
+
+
+def _cpu_s(pid: int | None) -> float:
+    """CPU time (user + system) of a process, all its threads [s]."""
+    if pid is None:
+        return float("nan")
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _steal_s() -> dict[str, float]:
+    """Per CPU: time the hypervisor gave this VM's vCPU to someone else [s] (/proc/stat)."""
+    out = {}
+    hz = os.sysconf("SC_CLK_TCK")
+    for ln in Path("/proc/stat").read_text().splitlines():
+        if ln.startswith("cpu") and ln[3:4].isdigit():
+            f = ln.split()
+            out[f[0]] = int(f[8]) / hz
+    return out
+
+
+def _cpu_snapshot(stack: "Stack") -> dict[str, Any]:
+    return {"core": _cpu_s(stack.core_pid), "frontend": _cpu_s(stack.frontend_pid),
+            "emulator": _cpu_s(stack.emu.pid if stack.emu is not None else None),
+            "bench": _cpu_s(os.getpid()), "steal": _steal_s()}
+
+
+def _cpu_delta(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = {k: round(b[k] - a[k], 2) for k in ("core", "frontend", "emulator", "bench")}
+    out["steal"] = {c: round(b["steal"][c] - a["steal"].get(c, 0.0), 2) for c in b["steal"]}
+    return out
 
 
 class Ctl:
@@ -212,6 +247,7 @@ def clients_at_full_rate(ctx, endpoint: str, n_clients: int, seconds: float, rat
 def run_case(stack: Stack, ctx, name: str, seconds: float, ctl: Ctl) -> dict:
     st0 = ctl("status")["result"]
     rss0 = stack.core_rss_mb()
+    cpu0 = _cpu_snapshot(stack)
     t0 = time.monotonic()
     extra: dict[str, Any] = {}
     if name.startswith("idle"):
@@ -264,7 +300,10 @@ def run_case(stack: Stack, ctx, name: str, seconds: float, ctl: Ctl) -> dict:
         time.sleep(seconds)
     time.sleep(max(0.0, seconds - (time.monotonic() - t0)))
     st1 = ctl("status")["result"]
-    return {"case": name, "seconds": time.monotonic() - t0,
+    causes = {c: [b - a for a, b in zip(st0["overrun_causes"][c][:2], v[:2])] + [v[2]]
+              for c, v in st1["overrun_causes"].items()}
+    return {"case": name, "seconds": time.monotonic() - t0, "causes": causes,
+            "cpu_s": _cpu_delta(cpu0, _cpu_snapshot(stack)),
             "skipped": st1["skipped_ticks"] - st0["skipped_ticks"], "overruns": st1["overruns"] - st0["overruns"],
             "stalls": st1["stalls"] - st0["stalls"], "state": st1["state"], "fault": st1["fault"],
             "fault_detail": st1["fault_detail"], "rss_mb_before": rss0, "rss_mb_after": stack.core_rss_mb(),
@@ -302,7 +341,8 @@ def run_backend(backend: str, seconds: float, pin: bool = False) -> list[dict]:
             rows.append({"backend": backend, **run_case(stack, ctx, name, seconds, ctl)})
             r = rows[-1]
             print(f"  {backend:8s} {name:36s} skipped {r['skipped']:6d}  state {r['state']:8s} "
-                  f"fault {r['fault']:9s} rss {r['rss_mb_before']:.1f} -> {r['rss_mb_after']:.1f} MB", flush=True)
+                  f"fault {r['fault']:9s} rss {r['rss_mb_before']:.1f} -> {r['rss_mb_after']:.1f} MB "
+                  f"causes {r['causes']} cpu {r['cpu_s']}", flush=True)
     finally:
         ctx.destroy(0)
         rows.append({"backend": backend, "case": "exit", "exit_code": stack.stop()})
