@@ -17,7 +17,9 @@ import argparse
 import json
 import os
 import platform
+import random
 import re
+import statistics
 import signal
 import subprocess
 import sys
@@ -37,6 +39,8 @@ NCTF = [sys.executable, "-m", "tools.cli"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=8.0, help="length of each case")
+    p.add_argument("--rounds", type=int, default=3, help="each case this many times, between idle runs")
+    p.add_argument("--seed", type=int, default=0, help="of the case order in each round")
     p.add_argument("--backends", default="sim,emulated", help="comma-separated: sim, emulated")
     p.add_argument("--json", default="", help="write the figures here too")
     p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end")
@@ -300,7 +304,7 @@ def run_case(stack: Stack, ctx, name: str, seconds: float, ctl: Ctl) -> dict:
         time.sleep(seconds)
     time.sleep(max(0.0, seconds - (time.monotonic() - t0)))
     st1 = ctl("status")["result"]
-    causes = {c: [b - a for a, b in zip(st0["overrun_causes"][c][:2], v[:2])] + [v[2]]
+    causes = {c: [b - a for a, b in zip(st0["overrun_causes"][c][:2], v[:2])]
               for c, v in st1["overrun_causes"].items()}
     return {"case": name, "seconds": time.monotonic() - t0, "causes": causes,
             "cpu_s": _cpu_delta(cpu0, _cpu_snapshot(stack)),
@@ -310,37 +314,58 @@ def run_case(stack: Stack, ctx, name: str, seconds: float, ctl: Ctl) -> dict:
             "core_alive": stack.proc.poll() is None, **extra}
 
 
-CASES = ["idle", "50 clients, full rate", "1 client, 2000 pings/s", "100k-point trajectory (active)",
+CASES = ["50 clients, full rate", "1 client, 2000 pings/s", "100k-point trajectory (active)",
          "100k-point trajectory (inactive)", "a subscriber that never reads", "200,000 subscriptions",
          "controller switch while holding"]
+#: the cases that issue 11 holds to 1.2x the idle run's skipped periods
+TARGET_CASES = ("50 clients, full rate", "100k-point trajectory (active)", "a subscriber that never reads",
+                "200,000 subscriptions")
+TARGET_RATIO = 1.2
 
 
-def run_backend(backend: str, seconds: float, pin: bool = False) -> list[dict]:
+def _prepare(ctl: Ctl, name: str) -> None:
+    """Every case starts from the same state: active, a sine running (the inactive
+    upload: disabled), the default law."""
+    if name == "100k-point trajectory (inactive)":
+        ctl("disable")
+        return
+    if ctl("status")["result"]["state"] == "fault":
+        ctl("reset")
+    if ctl("status")["result"]["state"] != "active":
+        ctl("enable")
+    if name != "controller switch while holding" and ctl("status")["result"]["trajectory"] != "sine":
+        ctl("sine", amplitude=0.5e-3, frequency=1.0)
+
+
+def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3, seed: int = 0) -> list[dict]:
+    """idle, case, idle, case, ..., idle: each case `rounds` times, in a shuffled order
+    each round, so that every case run has an idle run of the same length, under the
+    same conditions, right before and right after it. (One idle run at the start and
+    one at the end would compare a case with whatever the machine did minutes away.)"""
     tmp = Path(tempfile.mkdtemp(prefix=f"nctf-stress-{backend}-"))
     stack = Stack(backend, tmp, pin)
     ctx = zmq.Context()
     ctl = Ctl(ctx, stack.command)
     rows = []
+    rng = random.Random(seed)
+    plan = ["idle"]
+    for r in range(rounds):
+        order = list(CASES)
+        rng.shuffle(order)
+        for name in order:
+            plan += [name, "idle"]
+    if backend == "emulated":
+        plan.append("device emulator killed")       # ends the emulated stack: last
     try:
         ctl("enable")
         ctl("sine", amplitude=0.5e-3, frequency=1.0)
         time.sleep(3.0)                                  # warm-up: start-up transients are not the idle figure
-        cases = CASES + ["idle (again)"] + (["device emulator killed"] if backend == "emulated" else [])
-        for name in cases:
-            if name == "100k-point trajectory (inactive)":
-                ctl("disable")
-            else:
-                st = ctl("status")["result"]
-                if st["state"] == "fault":
-                    ctl("reset")
-                if ctl("status")["result"]["state"] != "active":
-                    ctl("enable")
-                if name not in ("controller switch while holding",) and ctl("status")["result"]["trajectory"] != "sine":
-                    ctl("sine", amplitude=0.5e-3, frequency=1.0)
+        for j, name in enumerate(plan):
+            _prepare(ctl, name)
             time.sleep(0.5)
-            rows.append({"backend": backend, **run_case(stack, ctx, name, seconds, ctl)})
+            rows.append({"backend": backend, "run": j, **run_case(stack, ctx, name, seconds, ctl)})
             r = rows[-1]
-            print(f"  {backend:8s} {name:36s} skipped {r['skipped']:6d}  state {r['state']:8s} "
+            print(f"  {backend:8s} {j:3d} {name:34s} skipped {r['skipped']:5d}  state {r['state']:8s} "
                   f"fault {r['fault']:9s} rss {r['rss_mb_before']:.1f} -> {r['rss_mb_after']:.1f} MB "
                   f"causes {r['causes']} cpu {r['cpu_s']}", flush=True)
     finally:
@@ -349,31 +374,93 @@ def run_backend(backend: str, seconds: float, pin: bool = False) -> list[dict]:
     return rows
 
 
+def summarise(rows: list[dict], backend: str) -> list[dict]:
+    """Per case: each run's skipped periods against the mean of the idle runs right
+    before and after it ((case + 1) / (idle + 1)); the median ratio and its range.
+    The idle runs get the same treatment (each against its two neighbours): the
+    spread that the method itself shows with no load at all."""
+    runs = [r for r in rows if r["backend"] == backend and r["case"] != "exit"]
+    by_run = {r["run"]: r for r in runs}
+    idle_runs = [r for r in runs if r["case"] == "idle"]
+    out = []
+    for name in ["idle"] + CASES + ["device emulator killed"]:
+        mine = [r for r in runs if r["case"] == name]
+        if not mine:
+            continue
+        ratios, baselines = [], []
+        for r in mine:
+            if name == "idle":
+                nb = [by_run[j] for j in (r["run"] - 2, r["run"] + 2) if j in by_run and by_run[j]["case"] == "idle"]
+            else:
+                nb = [by_run[j] for j in (r["run"] - 1, r["run"] + 1) if j in by_run and by_run[j]["case"] == "idle"]
+            if not nb:
+                continue
+            base = sum(x["skipped"] for x in nb) / len(nb)
+            baselines.append(base)
+            ratios.append((r["skipped"] + 1) / (base + 1))
+        causes = {c: sum(r["causes"][c][1] for r in mine) for c in mine[0]["causes"]}
+        summ = {"backend": backend, "case": name, "runs": len(mine), "skipped": [r["skipped"] for r in mine],
+                "adjacent_idle": [round(b, 1) for b in baselines], "ratios": [round(x, 2) for x in ratios],
+                "ratio_median": statistics.median(ratios) if ratios else float("nan"),
+                "ratio_min": min(ratios) if ratios else float("nan"), "ratio_max": max(ratios) if ratios else float("nan"),
+                "overruns": sum(r["overruns"] for r in mine), "skipped_by_cause": causes,
+                "faults": sorted({r["fault"] for r in mine if r["fault"] != "none"}),
+                "states": sorted({r["state"] for r in mine}),
+                "rss_growth_mb_max": max(r["rss_mb_after"] - r["rss_mb_before"] for r in mine),
+                "cpu_s_mean": {k: round(statistics.mean(r["cpu_s"][k] for r in mine), 2)
+                               for k in ("core", "frontend", "emulator", "bench")}}
+        for key in ("sent", "ok", "busy", "other", "unanswered", "uploads", "refused"):
+            if key in mine[0]:
+                summ[key] = sum(r.get(key, 0) for r in mine)
+        if "switch_ok" in mine[0]:
+            summ["switch_ok"] = all(r["switch_ok"] for r in mine)
+            summ["switch_i"] = [(round(r["i_before"], 4), round(r["i_after"], 4)) for r in mine]
+        if name in TARGET_CASES:
+            summ["target"] = TARGET_RATIO
+            summ["meets_target"] = summ["ratio_median"] <= TARGET_RATIO
+        out.append(summ)
+    return out
+
+
+def _requests(s: dict) -> str:
+    if "sent" in s:
+        return (f"{s['sent']} sent: {s['ok']} ok, {s['busy']} busy, {s.get('other', 0)} other, "
+                f"{s.get('unanswered', 0)} unanswered")
+    if "uploads" in s:
+        return f"{s['uploads']} uploads: {s['ok']} ok, {s['refused']} refused"
+    if "switch_ok" in s:
+        return f"switch ok {s['switch_ok']}, i " + ", ".join(f"{a:.4f} -> {b:.4f}" for a, b in s["switch_i"]) + " A"
+    return ""
+
+
 def run(args: argparse.Namespace) -> int:
     rows: list[dict] = []
-    for b in args.backends.split(","):
-        rows += run_backend(b.strip(), args.seconds, args.pin)
-    print(f"\n`nctf bench stress --seconds {args.seconds:g}{' --pin' if args.pin else ''}` ({platform.machine()}, {os.cpu_count()} cpus, "
-          f"load average {os.getloadavg()[0]:.2f})\n")
-    print("| backend | case | skipped periods | vs idle | overruns | state after | fault | core RSS before -> after [MB] | requests |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for b in args.backends.split(","):
-        idle = next(r for r in rows if r["backend"] == b.strip() and r["case"] == "idle")
-        for r in rows:
-            if r["backend"] != b.strip() or r["case"] == "exit":
-                continue
-            ratio = (r["skipped"] + 1) / (idle["skipped"] + 1)
-            req = ""
-            if "sent" in r:
-                req = f"{r['sent']} sent: {r['ok']} ok, {r['busy']} busy, {r.get('other', 0)} other, {r.get('unanswered', 0)} unanswered"
-            elif "uploads" in r:
-                req = f"{r['uploads']} uploads: {r['ok']} ok, {r['refused']} refused"
-            elif "switch_ok" in r:
-                req = f"switch ok {r['switch_ok']}, i {r['i_before']:.4f} -> {r['i_after']:.4f} A"
-            print(f"| {b} | {r['case']} | {r['skipped']} | {ratio:.2f} | {r['overruns']} | {r['state']} | "
-                  f"{r['fault']} | {r['rss_mb_before']:.1f} -> {r['rss_mb_after']:.1f} | {req} |")
-        ex = next(r for r in rows if r["backend"] == b.strip() and r["case"] == "exit")
-        print(f"| {b} | exit code after SIGTERM | {ex['exit_code']} | | | | | | |")
+    backends = [b.strip() for b in args.backends.split(",")]
+    started = time.strftime("%Y-%m-%d %H:%M")
+    for b in backends:
+        rows += run_backend(b, args.seconds, args.pin, args.rounds, args.seed)
+    summaries = [s for b in backends for s in summarise(rows, b)]
+    print(f"\n`nctf bench stress --seconds {args.seconds:g} --rounds {args.rounds}{' --pin' if args.pin else ''}` "
+          f"({started}, {platform.machine()}, {os.cpu_count()} cpus, load average at the end "
+          f"{os.getloadavg()[0]:.2f})\n")
+    print("| backend | case | runs | skipped periods, each run | adjacent idle runs' mean | vs idle: median (range) "
+          "| skipped by cause: wake / read / tick / after | faults | core RSS growth max [MB] | requests |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for s in summaries:
+        c = s["skipped_by_cause"]
+        flag = "" if "target" not in s else (" ✓" if s["meets_target"] else " ✗")
+        print(f"| {s['backend']} | {s['case']} | {s['runs']} | {', '.join(map(str, s['skipped']))} | "
+              f"{', '.join(f'{b:g}' for b in s['adjacent_idle'])} | "
+              f"**{s['ratio_median']:.2f}**{flag} ({s['ratio_min']:.2f}-{s['ratio_max']:.2f}) | "
+              f"{c['wake']} / {c['read']} / {c['tick']} / {c['after']} | {', '.join(s['faults']) or 'none'} | "
+              f"{s['rss_growth_mb_max']:.1f} | {_requests(s)} |")
+    for b in backends:
+        ex = next(r for r in rows if r["backend"] == b and r["case"] == "exit")
+        print(f"| {b} | exit code after SIGTERM | {ex['exit_code']} | | | | | | | |")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+        Path(args.json).write_text(json.dumps({"command": f"nctf bench stress --seconds {args.seconds:g} "
+                                               f"--rounds {args.rounds}{' --pin' if args.pin else ''}",
+                                               "started": started, "machine": platform.machine(),
+                                               "cpus": os.cpu_count(), "summary": summaries, "runs": rows},
+                                              indent=1))
     return 0
