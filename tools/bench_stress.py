@@ -34,6 +34,8 @@ import numpy as np
 import zmq
 
 ROOT = Path(__file__).resolve().parents[1]
+CORE_CPU = 1                                       # --pin: [rt] cpu of the core
+OTHER_CPUS = set(range(os.cpu_count() or 2)) - {CORE_CPU} or {0}
 NCTF = [sys.executable, "-m", "tools.cli"]
 
 
@@ -43,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="of the case order in each round")
     p.add_argument("--backends", default="sim,emulated", help="comma-separated: sim, emulated")
     p.add_argument("--json", default="", help="write the figures here too")
-    p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end")
+    p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end; "
+                   "the device emulator and the load generator on the CPUs other than the core's")
 
 
 # -- the service under test -----------------------------------------------------------------------------
@@ -59,14 +62,14 @@ class Stack:
 
     def __init__(self, backend: str, tmp: Path, pin: bool = False) -> None:
         self.pin = pin
+        self.emu = None
         self.backend = backend
         self.tmp = tmp
         self.log = tmp / f"serve-{backend}.log"
-        self.emu: subprocess.Popen | None = None
         cfg = self._emulated_config() if backend == "emulated" else self._sim_config()
         if pin:
-            text = _sub(r"^cpu = -?\d+", "cpu = 1", cfg.read_text())
-            cfg.write_text(_sub(r"^(overrun_fault_count = )", r"frontend_cpu = 0\n\1", text))
+            text = _sub(r"^cpu = -?\d+", f"cpu = {CORE_CPU}", cfg.read_text())
+            cfg.write_text(_sub(r"^(overrun_fault_count = )", rf"frontend_cpu = {min(OTHER_CPUS)}\n\1", text))
         self.proc = subprocess.Popen(NCTF + ["serve", "--config", str(cfg), "--command", "tcp://127.0.0.1:*",
                                              "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log)],
                                      cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -87,8 +90,12 @@ class Stack:
         sys.path.insert(0, str(ROOT / "tests"))
         from test_end_to_end_hw import read_json_line, write_configs, write_service_config  # the tests' recipe
         emu_toml, link = write_configs(self.tmp)
+        # --pin: the device emulator stands in for hardware, which does not run on the
+        # core's CPU: it goes with the front-end (and the load generator) to the others
+        pin_others = (lambda: os.sched_setaffinity(0, OTHER_CPUS)) if self.pin else None
         self.emu = subprocess.Popen(NCTF + ["emulate", "--config", str(emu_toml)], cwd=ROOT,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=pin_others)
         ready = read_json_line(self.emu, 30)
         cfg = write_service_config(self.tmp, link, ready["can_port"])
         # the deployment's own overrun policy, not the tests' switch: a fault here is a finding
@@ -435,6 +442,10 @@ def _requests(s: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     rows: list[dict] = []
+    if args.pin:
+        # the clients of a real stage run on other machines; here they share the VM, so
+        # they stay off the core's CPU (with the front-end), not on top of the loop
+        os.sched_setaffinity(0, OTHER_CPUS)
     backends = [b.strip() for b in args.backends.split(",")]
     started = time.strftime("%Y-%m-%d %H:%M")
     for b in backends:
