@@ -37,6 +37,7 @@ class ControlLoop:
         self.current_a = 0.0 # last current written
         self.k = -1          # last tick index run
         self.read_ns = 0     # how long the last tick's axis.read() took (the device exchange) [ns]
+        self.now_ns = _monotonic_ns   # the clock read_ns is measured on (the service sets its own)
         self.error: BaseException | None = None   # the exception an internal fault came from
         #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
         self._skip = getattr(axis, "skip", None)
@@ -110,13 +111,14 @@ class ControlLoop:
         try:
             if skipped > 0 and self._skip is not None:
                 self._skip(skipped)              # a simulated stage lives through the missed periods too
-            t_read = _monotonic_ns()
+            now_ns = self.now_ns
+            t_read = now_ns()
             try:
                 x = axis.read()
             except OSError as exc:               # the transport is gone (broken pipe, closed port)
                 sup.trip(FAULT_SENSOR, _device_detail("interferometer", exc))
                 x = self.x_m
-            self.read_ns = _monotonic_ns() - t_read
+            self.read_ns = now_ns() - t_read
             if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
                 sup.trip(FAULT_SENSOR, _D_NONFINITE)
                 x = self.x_m

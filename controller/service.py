@@ -134,6 +134,7 @@ class Service:
         self.recorder = Recorder(self.batch_ticks * cfg.zmq.ring_batches)
         self.loop = ControlLoop(self.axis, self.laws[cfg.loop.controller], self.reference, self.supervisor,
                                 self.recorder, self.period_s)
+        self.loop.now_ns = self.clock.now_ns      # read_ns on the loop's own clock (virtual in tests)
         ff, self.feasibility = build_feedforward(cfg, self.log)
         self.loop.set_feedforward(ff, bool(cfg.loop.feedforward) and ff is not None)
         self.ranges = ranges_of(cfg)

@@ -219,3 +219,34 @@ def test_switching_the_law_while_holding_against_a_force_keeps_the_current(to):
     assert np.max(np.abs(i_after - i0)) < 0.05 * abs(i0)
     assert np.max(np.abs(x_after - x0)) < 50e-9, np.max(np.abs(x_after - x0))
     assert h.svc.axis.state == ACTIVE
+
+
+# -- what an overrun came from ------------------------------------------------------------------------
+def test_overrun_causes_tell_a_late_wake_up_from_a_long_device_read():
+    """The status says what each overrun came from: a wake-up that came late after the
+    previous period's work was done ("wake"), or the previous period's axis.read()
+    running into the next period ("read", e.g. waiting on a device)."""
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"overrun_fault_count": 1000})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    clock.add_lateness(clock._waits + 20, 2e-3)           # 5 periods late, the work long done
+    h.ticks(100)
+    causes = ok(h.cmd("status"))["overrun_causes"]
+    assert causes["wake"][:2] == [1, 5] and causes["read"][:2] == [0, 0]
+    axis = h.svc.axis
+    read = axis.read
+    slow = {"n": 0}
+
+    def slow_read():
+        slow["n"] += 1
+        if slow["n"] == 30:
+            clock.advance(1.5e-3)                        # one device exchange that takes 1.5 ms
+        return read()
+
+    axis.read = slow_read
+    h.ticks(100)
+    st = ok(h.cmd("status"))
+    assert st["overrun_causes"]["read"][:2] == [1, 2]     # 1.5 ms from its deadline: the next 2 periods missed
+    assert st["overrun_causes"]["read"][2] == 1_500_000
+    assert st["overrun_causes"]["wake"][:2] == [1, 5] and st["overruns"] == 2

@@ -335,3 +335,29 @@ def test_deployment_hw_tables_parse_strictly():
         assert axis.interferometer.m_per_count == pytest.approx(M_PER_COUNT, rel=1e-12)
         budget = axis.cfg.interferometer.frame_timeout_s + axis.cfg.amplifier.tpdo_deadline_s
         assert budget < 400e-6
+
+
+def test_the_tick_never_selects_on_the_tty(board_factory, monkeypatch):
+    """Linux's n_tty_poll waits, uninterruptibly and past select()'s timeout, for the
+    kernel worker that moves received bytes into the line discipline: a SCHED_FIFO loop
+    that select()s its serial port waits on an ordinary kworker (measured: up to 6.5 ms,
+    each an overrun). The tick asks FIONREAD instead; only set-up may select()."""
+    import drivers.interferometer as mod
+    board = board_factory([("good", 7), ("garbage", 8), ("good", 9)])
+    ifm = open_driver(board, frame_timeout_s=0.05)
+    try:
+        ifm.identify()
+        seen = []
+        real = mod.select.select
+
+        def spy(r, w, x, *t):
+            seen.append(list(r))
+            return real(r, w, x, *t)
+
+        monkeypatch.setattr(mod.select, "select", spy)
+        assert ifm.sample() == FAULT_NONE and ifm.count == 7
+        assert ifm.sample() == FAULT_NONE and ifm.count == 8
+        assert ifm.sample() == FAULT_NONE and ifm.count == 9
+        assert all(ifm._fd not in r for r in seen), seen
+    finally:
+        ifm.close()
