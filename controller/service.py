@@ -164,6 +164,7 @@ class Service:
         # what each overrun came from (status "overrun_causes"): cause -> [overruns,
         # skipped periods, longest part ns]; see _note_cause
         self.overrun_causes: dict[str, list[int]] = {c: [0, 0, 0] for c in OVERRUN_CAUSES}
+        self._device_counters = getattr(self.axis, "counters", None)   # hw: bad frames, missed TPDO1s
         # the channel to the front-end (None: in-process)
         self.channel = channel
         self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
@@ -208,6 +209,7 @@ class Service:
             "status_dropped": ch.dropped[b"sta"] if ch else 0,
             "logs_dropped": ch.dropped[b"log"] if ch else 0,
             "overrun_causes": {c: list(v) for c, v in self.overrun_causes.items()},
+            "device_counters": self._device_counters() if self._device_counters is not None else {},
             "stalls": self.stalls, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
             "frontend_losses": self.frontend_losses,
             "requests": self.requests,

@@ -162,6 +162,14 @@ class HwAxis(Axis):
         one-period delay). Tick-safe. Unless active: zero."""
         self._pending_a = current_a if self.state == ACTIVE else 0.0
 
+    # -- diagnostics ------------------------------------------------------------------------------------
+    def counters(self) -> dict[str, int]:
+        """What the devices did late or not at all, since start (cheap: the service's
+        status carries it): frames that timed out or were bad, late answers skipped,
+        TPDO1s missed."""
+        ifm, amp = self.interferometer, self.amplifier
+        return {"bad_frames": ifm.bad_frames, "late_frames": ifm.late_frames, "missed_tpdo": amp.missed_tpdo}
+
     # -- diagnostics (not tick-safe) ----------------------------------------------------------------
     def describe(self) -> dict[str, Any]:
         ifm, amp = self.interferometer, self.amplifier

@@ -35,7 +35,8 @@ import zmq
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE_CPU = 1                                       # --pin: [rt] cpu of the core
-OTHER_CPUS = set(range(os.cpu_count() or 2)) - {CORE_CPU} or {0}
+ALL_CPUS = set(range(os.cpu_count() or 2))
+OTHER_CPUS = ALL_CPUS - {CORE_CPU} or {0}
 NCTF = [sys.executable, "-m", "tools.cli"]
 
 
@@ -46,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backends", default="sim,emulated", help="comma-separated: sim, emulated")
     p.add_argument("--json", default="", help="write the figures here too")
     p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end; "
-                   "the device emulator and the load generator on the CPUs other than the core's")
+                   "the load generator on the CPUs other than the core's")
 
 
 # -- the service under test -----------------------------------------------------------------------------
@@ -90,12 +91,14 @@ class Stack:
         sys.path.insert(0, str(ROOT / "tests"))
         from test_end_to_end_hw import read_json_line, write_configs, write_service_config  # the tests' recipe
         emu_toml, link = write_configs(self.tmp)
-        # --pin: the device emulator stands in for hardware, which does not run on the
-        # core's CPU: it goes with the front-end (and the load generator) to the others
-        pin_others = (lambda: os.sched_setaffinity(0, OTHER_CPUS)) if self.pin else None
+        # the device emulator is not pinned, even with --pin: on CPU0 with the front-end,
+        # its SCHED_FIFO threads (~50 % of a CPU) starved the front-end (SCHED_OTHER)
+        # into a core_lost / frontend_lost and the tty's kernel worker into 40 ms of
+        # missing frames (sensor faults in most runs); unpinned it runs in the time
+        # the core leaves on CPU1, below the core's priority
         self.emu = subprocess.Popen(NCTF + ["emulate", "--config", str(emu_toml)], cwd=ROOT,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                    preexec_fn=pin_others)
+                                    preexec_fn=lambda: os.sched_setaffinity(0, ALL_CPUS))
         ready = read_json_line(self.emu, 30)
         cfg = write_service_config(self.tmp, link, ready["can_port"])
         # the deployment's own overrun policy, not the tests' switch: a fault here is a finding
@@ -313,7 +316,8 @@ def run_case(stack: Stack, ctx, name: str, seconds: float, ctl: Ctl) -> dict:
     st1 = ctl("status")["result"]
     causes = {c: [b - a for a, b in zip(st0["overrun_causes"][c][:2], v[:2])]
               for c, v in st1["overrun_causes"].items()}
-    return {"case": name, "seconds": time.monotonic() - t0, "causes": causes,
+    devices = {k: v - st0.get("device_counters", {}).get(k, 0) for k, v in st1.get("device_counters", {}).items()}
+    return {"case": name, "seconds": time.monotonic() - t0, "causes": causes, "devices": devices,
             "cpu_s": _cpu_delta(cpu0, _cpu_snapshot(stack)),
             "skipped": st1["skipped_ticks"] - st0["skipped_ticks"], "overruns": st1["overruns"] - st0["overruns"],
             "stalls": st1["stalls"] - st0["stalls"], "state": st1["state"], "fault": st1["fault"],
@@ -344,7 +348,8 @@ def _prepare(ctl: Ctl, name: str) -> None:
         ctl("sine", amplitude=0.5e-3, frequency=1.0)
 
 
-def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3, seed: int = 0) -> list[dict]:
+def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3, seed: int = 0,
+                rows: list[dict] | None = None) -> list[dict]:
     """idle, case, idle, case, ..., idle: each case `rounds` times, in a shuffled order
     each round, so that every case run has an idle run of the same length, under the
     same conditions, right before and right after it. (One idle run at the start and
@@ -353,7 +358,7 @@ def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3
     stack = Stack(backend, tmp, pin)
     ctx = zmq.Context()
     ctl = Ctl(ctx, stack.command)
-    rows = []
+    rows = [] if rows is None else rows               # appended to as it goes: a failure keeps the runs so far
     rng = random.Random(seed)
     plan = ["idle"]
     for r in range(rounds):
@@ -374,7 +379,7 @@ def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3
             r = rows[-1]
             print(f"  {backend:8s} {j:3d} {name:34s} skipped {r['skipped']:5d}  state {r['state']:8s} "
                   f"fault {r['fault']:9s} rss {r['rss_mb_before']:.1f} -> {r['rss_mb_after']:.1f} MB "
-                  f"causes {r['causes']} cpu {r['cpu_s']}", flush=True)
+                  f"causes {r['causes']} devices {r['devices']} cpu {r['cpu_s']}", flush=True)
     finally:
         ctx.destroy(0)
         rows.append({"backend": backend, "case": "exit", "exit_code": stack.stop()})
@@ -406,11 +411,13 @@ def summarise(rows: list[dict], backend: str) -> list[dict]:
             baselines.append(base)
             ratios.append((r["skipped"] + 1) / (base + 1))
         causes = {c: sum(r["causes"][c][1] for r in mine) for c in mine[0]["causes"]}
+        devices = {k: sum(r.get("devices", {}).get(k, 0) for r in mine) for k in mine[0].get("devices", {})}
         summ = {"backend": backend, "case": name, "runs": len(mine), "skipped": [r["skipped"] for r in mine],
                 "adjacent_idle": [round(b, 1) for b in baselines], "ratios": [round(x, 2) for x in ratios],
                 "ratio_median": statistics.median(ratios) if ratios else float("nan"),
                 "ratio_min": min(ratios) if ratios else float("nan"), "ratio_max": max(ratios) if ratios else float("nan"),
-                "overruns": sum(r["overruns"] for r in mine), "skipped_by_cause": causes,
+                "overruns": sum(r["overruns"] for r in mine), "skipped_by_cause": causes, "devices": devices,
+                "fault_details": sorted({r["fault_detail"] for r in mine if r["fault"] != "none"}),
                 "faults": sorted({r["fault"] for r in mine if r["fault"] != "none"}),
                 "states": sorted({r["state"] for r in mine}),
                 "rss_growth_mb_max": max(r["rss_mb_after"] - r["rss_mb_before"] for r in mine),
@@ -448,8 +455,16 @@ def run(args: argparse.Namespace) -> int:
         os.sched_setaffinity(0, OTHER_CPUS)
     backends = [b.strip() for b in args.backends.split(",")]
     started = time.strftime("%Y-%m-%d %H:%M")
+    errors = {}
     for b in backends:
-        rows += run_backend(b, args.seconds, args.pin, args.rounds, args.seed)
+        try:
+            run_backend(b, args.seconds, args.pin, args.rounds, args.seed, rows)
+        except Exception as exc:  # noqa: BLE001 - a stack that fails is a finding: report it, go on
+            errors[b] = f"{type(exc).__name__}: {exc}"
+            print(f"  {b}: the run failed: {errors[b]}", flush=True)
+        if args.json:                                   # what there is so far
+            Path(args.json).write_text(json.dumps({"partial": True, "runs": rows, "errors": errors}, indent=1))
+    backends = [b for b in backends if b not in errors or any(r["backend"] == b and r["case"] == "idle" for r in rows)]
     summaries = [s for b in backends for s in summarise(rows, b)]
     print(f"\n`nctf bench stress --seconds {args.seconds:g} --rounds {args.rounds}{' --pin' if args.pin else ''}` "
           f"({started}, {platform.machine()}, {os.cpu_count()} cpus, load average at the end "
@@ -466,12 +481,15 @@ def run(args: argparse.Namespace) -> int:
               f"{c['wake']} / {c['read']} / {c['tick']} / {c['after']} | {', '.join(s['faults']) or 'none'} | "
               f"{s['rss_growth_mb_max']:.1f} | {_requests(s)} |")
     for b in backends:
-        ex = next(r for r in rows if r["backend"] == b and r["case"] == "exit")
+        ex = next((r for r in rows if r["backend"] == b and r["case"] == "exit"), {"exit_code": "?"})
         print(f"| {b} | exit code after SIGTERM | {ex['exit_code']} | | | | | | | |")
+    for b, e in errors.items():
+        print(f"\n{b}: the run failed: {e}")
     if args.json:
         Path(args.json).write_text(json.dumps({"command": f"nctf bench stress --seconds {args.seconds:g} "
                                                f"--rounds {args.rounds}{' --pin' if args.pin else ''}",
                                                "started": started, "machine": platform.machine(),
-                                               "cpus": os.cpu_count(), "summary": summaries, "runs": rows},
+                                               "cpus": os.cpu_count(), "errors": errors, "summary": summaries,
+                                               "runs": rows},
                                               indent=1))
     return 0
