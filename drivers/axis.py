@@ -7,8 +7,8 @@ drivers.config). Start-up runs before the loop and raises HalError naming the de
 
 The tick overlaps the two devices' round trips: `read()` triggers the interferometer,
 sends RPDO1 (the current written in the previous tick) and SYNC, then collects the
-frame (FIONREAD every 20 us: a tty is never select()ed in the tick, see
-Interferometer.POLL_S) and the TPDO1 (select() on the CAN socket in between). The
+frame and the TPDO1 (one select() on both, or with tty_wait = "fionread" FIONREAD on
+the tty every 20 us and select() on the CAN socket in between: Interferometer.POLL_S). The
 drive applies the current at that SYNC, i.e. at the sampling instant of the next
 period: eq. 3's one-period delay (u(k) computed from y(k) acts from t = (k+1) T). `write()` only stores the command.
 """
@@ -40,6 +40,8 @@ class HwAxis(Axis):
         self.interferometer = Interferometer(cfg.interferometer)
         self.amplifier = Amplifier(cfg.amplifier, bus_factory=bus_factory)
         self._pending_a = 0.0        # written in tick k, sent at the SYNC of tick k+1 (eq. 3)
+        self._rl: list[int] = []
+        self._rl_ifm: list[int] = []
         self._rl_can: list[int] = []
         self._none: tuple = ()
         self._can_fd = -1
@@ -67,6 +69,8 @@ class HwAxis(Axis):
             raise
         self._pending_a = 0.0
         self._can_fd = amp.fd
+        self._rl = [ifm._fd, amp.fd] if amp.fd >= 0 else [ifm._fd]
+        self._rl_ifm = [ifm._fd]
         self._rl_can = [amp.fd] if amp.fd >= 0 else []
 
     def _enable(self) -> None:
@@ -115,6 +119,54 @@ class HwAxis(Axis):
             acode = amp.send_cycle(f.CW_ENABLE_OPERATION, self._pending_a)
         else:
             acode = amp.send_cycle(f.CW_SHUTDOWN, 0.0)
+        if not ifm.fionread:
+            perf = time.perf_counter
+            sel = select.select
+            rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
+            can_fd = self._can_fd
+            while True:
+                # wait for whichever is still pending, up to the later of their deadlines
+                now = perf()
+                wait = -1.0
+                if not ifm.done:
+                    wait = ifm.deadline - now
+                if not amp.tpdo_done:
+                    w = amp.deadline - now
+                    if w > wait:
+                        wait = w
+                    if can_fd < 0:
+                        amp.poll()
+                        if wait > _VIRTUAL_POLL_S:
+                            wait = _VIRTUAL_POLL_S
+                if wait <= 0.0:
+                    break
+                if ifm.done:
+                    r, _, _ = sel(rl_can, none, none, wait)
+                elif amp.tpdo_done:
+                    r, _, _ = sel(rl_ifm, none, none, wait)
+                else:
+                    r, _, _ = sel(rl, none, none, wait)
+                for fd in r:
+                    if fd == can_fd:
+                        amp.poll()
+                    else:
+                        ifm.receive()
+        else:
+            self._wait_fionread(ifm, amp)
+        icode = ifm.finish()
+        if acode == FAULT_NONE:
+            acode = amp.finish()
+        if icode != FAULT_NONE:
+            self.set_fault(icode, ifm.detail)
+        if acode != FAULT_NONE:
+            self.set_fault(acode, amp.detail)
+            amp.disable()
+        return ifm.position_m
+
+    def _wait_fionread(self, ifm: Interferometer, amp: Amplifier) -> None:
+        """read()'s wait with tty_wait = "fionread": the tty asked with FIONREAD every
+        POLL_S, never select()ed (Interferometer.POLL_S says why), the CAN socket
+        select()ed in between."""
         perf = time.perf_counter
         sel = select.select
         sleep = time.sleep
@@ -122,9 +174,7 @@ class HwAxis(Axis):
         can_fd = self._can_fd
         ifm_step = ifm.POLL_S
         while True:
-            # wait for whichever is still pending, up to the later of their deadlines;
-            # the interferometer's tty is asked with FIONREAD every POLL_S, never
-            # select()ed (Interferometer.POLL_S says why), the CAN socket is select()ed
+            # wait for whichever is still pending, up to the later of their deadlines
             if not ifm.done:
                 ifm.poll()
             now = perf()
@@ -147,15 +197,6 @@ class HwAxis(Axis):
                 sleep(wait)
             elif sel(rl_can, none, none, wait)[0]:
                 amp.poll()
-        icode = ifm.finish()
-        if acode == FAULT_NONE:
-            acode = amp.finish()
-        if icode != FAULT_NONE:
-            self.set_fault(icode, ifm.detail)
-        if acode != FAULT_NONE:
-            self.set_fault(acode, amp.detail)
-            amp.disable()
-        return ifm.position_m
 
     def write(self, current_a: float) -> None:
         """Store this tick's current [A]: it goes out with the next read()'s SYNC (eq. 3's

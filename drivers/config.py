@@ -17,6 +17,7 @@ class InterferometerConfig:
     baudrate: int = field(default=3_000_000, metadata=rng(300, 50_000_000, "8N1 baud rate"))
     max_period_share: float = field(default=0.25, metadata=rng(0.01, 1.0, "max share of the period the request + frame may take on the wire"))
     frame_timeout_s: float = field(default=150e-6, metadata=rng(1e-6, 10.0, "wait for the answer to one trigger"))
+    tty_wait: Literal["select", "fionread"] = field(default="select", metadata=rng(doc="how the tick waits for the frame: select() on the port (blocks, past the timeout, while the tty's kernel worker has bytes in flight) or FIONREAD every 20 us (never past the timeout); docs/devices.md"))
     startup_timeout_s: float = field(default=0.5, metadata=rng(1e-3, 30.0, "wait for identify / status answers before the loop"))
     bad_frame_tolerance: int = field(default=0, metadata=rng(0, 100, "consecutive bad frames (timeout, crc, seq, glitch) tolerated; beam loss never"))
     wavelength_vac_m: float = field(default=632.9914e-9, metadata=rng(100e-9, 20e-6, "laser vacuum wavelength"))

@@ -69,6 +69,7 @@ class Interferometer:
         self._rl: list[int] = []
         self._none: tuple = ()
         self._timeout_s = cfg.frame_timeout_s
+        self.fionread = cfg.tty_wait == "fionread"   # how the tick waits (POLL_S says why)
         self._tolerance = cfg.bad_frame_tolerance
         self._expected = -1      # seq of the next trigger's answer (-1: accept any, after a resync)
         self._consecutive_bad = 0
@@ -207,17 +208,20 @@ class Interferometer:
     # sample() = trigger() + poll() until done or the deadline + finish(). HwAxis calls
     # the parts itself to overlap this round trip with the amplifier's.
     #
-    # The port is never select()ed or poll()ed in the tick: for a tty, Linux's n_tty_poll
-    # (and a read that finds nothing) first waits, uninterruptibly and past any timeout,
-    # for the kernel worker that moves received bytes into the line discipline
-    # (flush_to_ldisc on the unbound workqueue, an ordinary SCHED_OTHER kworker). Any
-    # process on the machine can delay that worker by ms; the SCHED_FIFO loop then sat
-    # in D state inside read() (measured on the emulated stage with perf sched_switch:
-    # 4326 switch-outs in 4 s all in n_tty_poll -> __flush_work, gaps up to 6.5 ms, each
-    # an overrun; docs/benchmarks.md). FIONREAD does not wait for the worker, so the loop
-    # asks it every POLL_S until the frame is there or the deadline has passed: a frame
-    # that the kernel delivers late is a late frame (counted, tolerated up to
-    # bad_frame_tolerance), never a late loop.
+    # tty_wait = "select" (the default): select() on the port until the deadline. For a
+    # tty, Linux's n_tty_poll (and a read that finds nothing) first waits,
+    # uninterruptibly and past any timeout, for the kernel worker that moves received
+    # bytes into the line discipline (flush_to_ldisc on the unbound workqueue, an
+    # ordinary SCHED_OTHER kworker). Any process on the machine can delay that worker by
+    # ms, and the SCHED_FIFO loop then sits in D state inside read() (measured on the
+    # emulated stage with perf sched_switch: 4326 switch-outs in 4 s all in n_tty_poll
+    # -> __flush_work, gaps up to 6.5 ms, each an overrun; docs/benchmarks.md).
+    # tty_wait = "fionread": FIONREAD does not wait for the worker, so the loop asks it
+    # every POLL_S until the frame is there or the deadline has passed: a frame that the
+    # kernel delivers late is a late frame (counted, tolerated up to
+    # bad_frame_tolerance), never a late loop. On the loaded shared VM that turns runs
+    # of late frames into sensor faults (docs/benchmarks.md, "What remains"), which is
+    # why it is not the default yet.
     POLL_S = 20e-6
 
     def sample(self) -> int:
@@ -225,6 +229,16 @@ class Interferometer:
         if not self.trigger():
             return self.finish()
         perf = time.perf_counter
+        if not self.fionread:
+            rl, none = self._rl, self._none
+            while not self.done:
+                remaining = self.deadline - perf()
+                if remaining <= 0.0:
+                    break
+                r, _, _ = select.select(rl, none, none, remaining)
+                if r:
+                    self.receive()
+            return self.finish()
         sleep = time.sleep
         step = self.POLL_S
         while True:

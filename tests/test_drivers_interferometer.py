@@ -341,10 +341,11 @@ def test_the_tick_never_selects_on_the_tty(board_factory, monkeypatch):
     """Linux's n_tty_poll waits, uninterruptibly and past select()'s timeout, for the
     kernel worker that moves received bytes into the line discipline: a SCHED_FIFO loop
     that select()s its serial port waits on an ordinary kworker (measured: up to 6.5 ms,
-    each an overrun). The tick asks FIONREAD instead; only set-up may select()."""
+    each an overrun). With tty_wait = "fionread" the tick asks FIONREAD instead; only
+    set-up select()s."""
     import drivers.interferometer as mod
     board = board_factory([("good", 7), ("garbage", 8), ("good", 9)])
-    ifm = open_driver(board, frame_timeout_s=0.05)
+    ifm = open_driver(board, frame_timeout_s=0.05, tty_wait="fionread")
     try:
         ifm.identify()
         seen = []

@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="of the case order in each round")
     p.add_argument("--backends", default="sim,emulated", help="comma-separated: sim, emulated")
     p.add_argument("--json", default="", help="write the figures here too")
+    p.add_argument("--tty-wait", default="", choices=("", "select", "fionread"),
+                   help="emulated: [hw.interferometer] tty_wait (default: the config's)")
     p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end; "
                    "the load generator on the CPUs other than the core's")
 
@@ -61,8 +63,9 @@ def _sub(pattern: str, repl: Any, text: str) -> str:
 class Stack:
     """`nctf serve` (and for `emulated`, `nctf emulate`) in a temporary directory."""
 
-    def __init__(self, backend: str, tmp: Path, pin: bool = False) -> None:
+    def __init__(self, backend: str, tmp: Path, pin: bool = False, tty_wait: str = "") -> None:
         self.pin = pin
+        self.tty_wait = tty_wait
         self.emu = None
         self.backend = backend
         self.tmp = tmp
@@ -101,6 +104,9 @@ class Stack:
                                     preexec_fn=lambda: os.sched_setaffinity(0, ALL_CPUS))
         ready = read_json_line(self.emu, 30)
         cfg = write_service_config(self.tmp, link, ready["can_port"])
+        if self.tty_wait:
+            hw = self.tmp / "hw.toml"
+            hw.write_text(_sub(r"^(frame_timeout_s = .*)$", rf'\1\ntty_wait = "{self.tty_wait}"', hw.read_text()))
         # the deployment's own overrun policy, not the tests' switch: a fault here is a finding
         cfg.write_text(cfg.read_text().replace("overrun_fault = false\n", ""))
         return cfg
@@ -349,13 +355,13 @@ def _prepare(ctl: Ctl, name: str) -> None:
 
 
 def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3, seed: int = 0,
-                rows: list[dict] | None = None) -> list[dict]:
+                rows: list[dict] | None = None, tty_wait: str = "") -> list[dict]:
     """idle, case, idle, case, ..., idle: each case `rounds` times, in a shuffled order
     each round, so that every case run has an idle run of the same length, under the
     same conditions, right before and right after it. (One idle run at the start and
     one at the end would compare a case with whatever the machine did minutes away.)"""
     tmp = Path(tempfile.mkdtemp(prefix=f"nctf-stress-{backend}-"))
-    stack = Stack(backend, tmp, pin)
+    stack = Stack(backend, tmp, pin, tty_wait)
     ctx = zmq.Context()
     ctl = Ctl(ctx, stack.command)
     rows = [] if rows is None else rows               # appended to as it goes: a failure keeps the runs so far
@@ -458,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
     errors = {}
     for b in backends:
         try:
-            run_backend(b, args.seconds, args.pin, args.rounds, args.seed, rows)
+            run_backend(b, args.seconds, args.pin, args.rounds, args.seed, rows, args.tty_wait)
         except Exception as exc:  # noqa: BLE001 - a stack that fails is a finding: report it, go on
             errors[b] = f"{type(exc).__name__}: {exc}"
             print(f"  {b}: the run failed: {errors[b]}", flush=True)
@@ -466,7 +472,8 @@ def run(args: argparse.Namespace) -> int:
             Path(args.json).write_text(json.dumps({"partial": True, "runs": rows, "errors": errors}, indent=1))
     backends = [b for b in backends if b not in errors or any(r["backend"] == b and r["case"] == "idle" for r in rows)]
     summaries = [s for b in backends for s in summarise(rows, b)]
-    print(f"\n`nctf bench stress --seconds {args.seconds:g} --rounds {args.rounds}{' --pin' if args.pin else ''}` "
+    tw = f" --tty-wait {args.tty_wait}" if args.tty_wait else ""
+    print(f"\n`nctf bench stress --seconds {args.seconds:g} --rounds {args.rounds}{' --pin' if args.pin else ''}{tw}` "
           f"({started}, {platform.machine()}, {os.cpu_count()} cpus, load average at the end "
           f"{os.getloadavg()[0]:.2f})\n")
     print("| backend | case | runs | skipped periods, each run | adjacent idle runs' mean | vs idle: median (range) "
@@ -487,7 +494,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"\n{b}: the run failed: {e}")
     if args.json:
         Path(args.json).write_text(json.dumps({"command": f"nctf bench stress --seconds {args.seconds:g} "
-                                               f"--rounds {args.rounds}{' --pin' if args.pin else ''}",
+                                               f"--rounds {args.rounds}{' --pin' if args.pin else ''}{tw}",
                                                "started": started, "machine": platform.machine(),
                                                "cpus": os.cpu_count(), "errors": errors, "summary": summaries,
                                                "runs": rows},
