@@ -7,9 +7,10 @@ drivers.config). Start-up runs before the loop and raises HalError naming the de
 
 The tick overlaps the two devices' round trips: `read()` triggers the interferometer,
 sends RPDO1 (the current written in the previous tick) and SYNC, then collects the
-frame and the TPDO1 with one select() on both. The drive applies the current at that
-SYNC, i.e. at the sampling instant of the next period: eq. 3's one-period delay
-(u(k) computed from y(k) acts from t = (k+1) T). `write()` only stores the command.
+frame and the TPDO1 (one select() on both, or with tty_wait = "fionread" FIONREAD on
+the tty every 20 us and select() on the CAN socket in between: Interferometer.POLL_S). The
+drive applies the current at that SYNC, i.e. at the sampling instant of the next
+period: eq. 3's one-period delay (u(k) computed from y(k) acts from t = (k+1) T). `write()` only stores the command.
 """
 
 from __future__ import annotations
@@ -120,37 +121,40 @@ class HwAxis(Axis):
             acode = amp.send_cycle(f.CW_ENABLE_OPERATION, self._pending_a)
         else:
             acode = amp.send_cycle(f.CW_SHUTDOWN, 0.0)
-        perf = time.perf_counter
-        sel = select.select
-        rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
-        can_fd = self._can_fd
-        while True:
-            # wait for whichever is still pending, up to the later of their deadlines
-            now = perf()
-            wait = -1.0
-            if not ifm.done:
-                wait = ifm.deadline - now
-            if not amp.tpdo_done:
-                w = amp.deadline - now
-                if w > wait:
-                    wait = w
-                if can_fd < 0:
-                    amp.poll()
-                    if wait > _VIRTUAL_POLL_S:
-                        wait = _VIRTUAL_POLL_S
-            if wait <= 0.0:
-                break
-            if ifm.done:
-                r, _, _ = sel(rl_can, none, none, wait)
-            elif amp.tpdo_done:
-                r, _, _ = sel(rl_ifm, none, none, wait)
-            else:
-                r, _, _ = sel(rl, none, none, wait)
-            for fd in r:
-                if fd == can_fd:
-                    amp.poll()
+        if not ifm.fionread:
+            perf = time.perf_counter
+            sel = select.select
+            rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
+            can_fd = self._can_fd
+            while True:
+                # wait for whichever is still pending, up to the later of their deadlines
+                now = perf()
+                wait = -1.0
+                if not ifm.done:
+                    wait = ifm.deadline - now
+                if not amp.tpdo_done:
+                    w = amp.deadline - now
+                    if w > wait:
+                        wait = w
+                    if can_fd < 0:
+                        amp.poll()
+                        if wait > _VIRTUAL_POLL_S:
+                            wait = _VIRTUAL_POLL_S
+                if wait <= 0.0:
+                    break
+                if ifm.done:
+                    r, _, _ = sel(rl_can, none, none, wait)
+                elif amp.tpdo_done:
+                    r, _, _ = sel(rl_ifm, none, none, wait)
                 else:
-                    ifm.receive()
+                    r, _, _ = sel(rl, none, none, wait)
+                for fd in r:
+                    if fd == can_fd:
+                        amp.poll()
+                    else:
+                        ifm.receive()
+        else:
+            self._wait_fionread(ifm, amp)
         icode = ifm.finish()
         if acode == FAULT_NONE:
             acode = amp.finish()
@@ -165,10 +169,53 @@ class HwAxis(Axis):
             amp.disable()
         return ifm.position_m
 
+    def _wait_fionread(self, ifm: Interferometer, amp: Amplifier) -> None:
+        """read()'s wait with tty_wait = "fionread": the tty asked with FIONREAD every
+        POLL_S, never select()ed (Interferometer.POLL_S says why), the CAN socket
+        select()ed in between."""
+        perf = time.perf_counter
+        sel = select.select
+        sleep = time.sleep
+        rl_can, none = self._rl_can, self._none
+        can_fd = self._can_fd
+        ifm_step = ifm.POLL_S
+        while True:
+            # wait for whichever is still pending, up to the later of their deadlines
+            if not ifm.done:
+                ifm.poll()
+            now = perf()
+            wait = -1.0
+            if not ifm.done:
+                wait = ifm.deadline - now
+            if not amp.tpdo_done:
+                w = amp.deadline - now
+                if w > wait:
+                    wait = w
+                if can_fd < 0:
+                    amp.poll()
+                    if wait > _VIRTUAL_POLL_S:
+                        wait = _VIRTUAL_POLL_S
+            if wait <= 0.0:
+                break
+            if not ifm.done and wait > ifm_step:
+                wait = ifm_step
+            if amp.tpdo_done or can_fd < 0:
+                sleep(wait)
+            elif sel(rl_can, none, none, wait)[0]:
+                amp.poll()
+
     def write(self, current_a: float) -> None:
         """Store this tick's current [A]: it goes out with the next read()'s SYNC (eq. 3's
         one-period delay). Tick-safe. Unless active: zero."""
         self._pending_a = current_a if self.state == ACTIVE else 0.0
+
+    # -- diagnostics ------------------------------------------------------------------------------------
+    def counters(self) -> dict[str, int]:
+        """What the devices did late or not at all, since start (cheap: the service's
+        status carries it): frames that timed out or were bad, late answers skipped,
+        TPDO1s missed."""
+        ifm, amp = self.interferometer, self.amplifier
+        return {"bad_frames": ifm.bad_frames, "late_frames": ifm.late_frames, "missed_tpdo": amp.missed_tpdo}
 
     # -- diagnostics (not tick-safe) ----------------------------------------------------------------
     def describe(self) -> dict[str, Any]:
