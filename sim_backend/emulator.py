@@ -4,17 +4,14 @@ and the CiA 402 amplifier (a CANopen node from config/eds/nctf-emu-vcm.eds,
 sim_backend.canopen_drive) on a socketcand-protocol CAN server on 127.0.0.1, so the `hw`
 backend's real drivers run end to end without hardware.
 
-One selector loop (TCP sockets, a wake-up pipe) in one thread, and the pty master read
-in a thread of its own (`_pty_loop` says why); the plant is advanced from the last
-event to `now` at every event, under one lock. Fault injection: `command(line)`
+One selector loop (pty master, TCP sockets, a wake-up pipe) in one thread; the plant is
+advanced from the last event to `now` at every event. Fault injection: `command(line)`
 in-process, or the same line protocol on a 127.0.0.1 TCP port (see docs/devices.md).
 """
 
 from __future__ import annotations
 
-import array
 import dataclasses
-import fcntl
 import heapq
 import json
 import os
@@ -22,7 +19,6 @@ import pty
 import select
 import selectors
 import socket
-import termios
 import threading
 import time
 import tty
@@ -110,8 +106,6 @@ class Emulator:
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
         self._pty_rl = [self._master]
-        self._pty_inq = array.array("i", [0])
-        self._pty_thread: threading.Thread | None = None
         self.pty_path = os.ttyname(self._slave)
         self.pty_link = ""
         if cfg.pty_link:
@@ -128,6 +122,7 @@ class Emulator:
         self.control_port = self._ctl_srv.getsockname()[1]
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
+        self._sel.register(self._master, selectors.EVENT_READ, "pty")
         self._sel.register(self._can_srv, selectors.EVENT_READ, "can_srv")
         self._sel.register(self._ctl_srv, selectors.EVENT_READ, "ctl_srv")
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
@@ -187,7 +182,15 @@ class Emulator:
 
     def _handle(self, key: selectors.SelectorKey) -> None:
         tag = key.data
-        if tag == "can_srv":
+        if tag == "pty":
+            try:
+                data = os.read(self._master, 4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.board.on_bytes(data, time.monotonic())
+        elif tag == "can_srv":
             try:
                 sock, _ = self._can_srv.accept()
             except BlockingIOError:
@@ -214,41 +217,6 @@ class Emulator:
             tag.on_readable()
             if tag.closed:
                 self._drop_can_client(tag)
-
-    def _read_pty(self) -> None:
-        """What the pty master holds now, to the board (under self._lock)."""
-        try:
-            data = os.read(self._master, 4096)
-        except OSError:                 # nothing there (EAGAIN), or no slave open
-            return
-        self.board.on_bytes(data, time.monotonic())
-
-    def _pty_waiting(self) -> bool:
-        """Bytes in the master's line discipline now (FIONREAD: never waits)."""
-        try:
-            fcntl.ioctl(self._master, termios.FIONREAD, self._pty_inq, True)
-        except OSError:
-            return False
-        return self._pty_inq[0] > 0
-
-    def _pty_loop(self) -> None:
-        """The pty master in a thread of its own. Linux's n_tty_poll (select() on a tty)
-        waits, uninterruptibly, for the kernel worker that moves written bytes into the
-        line discipline (flush_to_ldisc, an ordinary SCHED_OTHER kworker that the rest
-        of the machine can delay by ms: measured with perf, this thread in D state 13525
-        times in 6 s, up to 6.45 ms). In the selector loop that wait held up the CAN
-        side too: no TPDO1 until the kworker ran. Here it holds up only the serial
-        line, as the pty itself does; a real board's receiver has no such worker."""
-        self._apply_rt_priority()
-        rl = self._pty_rl
-        while self._running:
-            try:
-                r, _, _ = select.select(rl, (), (), 0.05)
-            except (OSError, ValueError):
-                return                  # closed
-            if r:
-                with self._lock:
-                    self._read_pty()
 
     def _drop_can_client(self, client: SocketcandClient) -> None:
         try:
@@ -376,15 +344,6 @@ class Emulator:
     def run(self) -> None:
         self._apply_rt_priority()
         self._running = True
-        self._pty_thread = threading.Thread(target=self._pty_loop, name="nctf-emulator-pty", daemon=True)
-        self._pty_thread.start()
-        try:
-            self._run()
-        finally:
-            self._running = False
-            self._pty_thread.join(timeout=1.0)
-
-    def _run(self) -> None:
         sel = self._sel
         drive = self.drive
         while self._running:
@@ -397,14 +356,20 @@ class Emulator:
             events = sel.select(timeout)
             with self._lock:
                 # the interferometer first: the driver triggers it before it sends RPDO1 +
-                # SYNC, and the frame's latency is what its short timeout watches. If the
-                # trigger is already in the line discipline (FIONREAD, which does not
-                # wait for the tty's kernel worker) but the pty thread has not taken it
-                # yet, answer it here, before the CAN frames (the TPDO's deadline is longer)
-                if events and self._pty_waiting():
-                    self._read_pty()
+                # SYNC, and the frame's latency is what its short timeout watches
+                pty_key = None
                 for key, _ in events:
-                    self._handle(key)
+                    if key.data == "pty":
+                        pty_key = key
+                        self._handle(key)
+                for key, _ in events:
+                    if key.data != "pty":
+                        if pty_key is None and select.select(self._pty_rl, (), (), 0)[0]:
+                            # the trigger was written before the CAN frames but is heard
+                            # after them: answer it first (the TPDO's deadline is longer)
+                            pty_key = sel.get_key(self._master)
+                            self._handle(pty_key)
+                        self._handle(key)
                 now = time.monotonic()
                 while self._timers and self._timers[0][0] <= now:
                     _, _, fn = heapq.heappop(self._timers)
