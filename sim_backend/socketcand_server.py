@@ -45,8 +45,6 @@ class SocketcandClient:
         self.channel = channel
         self.on_frame = on_frame
         self.raw = False
-        self._raw_at = 0.0
-        self._held: list[bytes] | None = None
         self.opened = False
         self.closed = False
         self._buf = ""
@@ -60,22 +58,14 @@ class SocketcandClient:
         except OSError:
             self.close()
 
-    #: after `< ok >` to rawmode, frames wait this long: python-can's socketcand client reads
+    #: after `< ok >` to rawmode, no frame for this long: python-can's socketcand client reads
     #: the ok with one recv() and refuses anything more in it ("Expected '< ok >' got:
     #: '< ok >< frame 701 ... >'"), which a drive's heartbeat right then would cause
     RAW_SETTLE_S = 0.02
 
     def send_frame(self, cob_id: int, data: bytes) -> None:
-        if not self.raw or self.closed:
-            return
-        line = format_frame(cob_id, data)
-        if self._held is not None:
-            if time.monotonic() < self._raw_at + self.RAW_SETTLE_S:
-                self._held.append(line)
-                return
-            line = b"".join(self._held) + line      # in order, after the settle time
-            self._held = None
-        self._send(line)
+        if self.raw and not self.closed:
+            self._send(format_frame(cob_id, data))
 
     def on_readable(self) -> None:
         try:
@@ -109,9 +99,8 @@ class SocketcandClient:
         elif word == "rawmode":
             if self.opened:
                 self._send(b"< ok >")
+                time.sleep(self.RAW_SETTLE_S)      # once per connection, before any frame
                 self.raw = True
-                self._raw_at = time.monotonic()
-                self._held = []
             else:
                 self._send(b"< error open a bus first >")
         elif word == "send" and self.raw:
