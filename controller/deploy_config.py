@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from config import resolve as resolve_config
 from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
@@ -208,5 +209,6 @@ def _replace(obj: DeployConfig, **kw: Any) -> DeployConfig:
 
 
 def load(path: str | Path) -> DeployConfig:
-    path = Path(path)
+    """`path` is a file, or the name of a bundled config ("sim", config.resolve)."""
+    path = resolve_config(path, missing_ok=True)
     return from_mapping(cfg.read_toml(path), str(path), str(path.parent))

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from config import resolve as resolve_config
 from controller import channel as C
 
 RESTARTS_PER_MINUTE = 5
@@ -33,7 +34,7 @@ EXIT_STARTUP = 2
 class Launcher:
     def __init__(self, config: str, *, seconds: float = 0.0, command: str | None = None,
                  telemetry: str | None = None, log_file: str | None = None, realtime: bool = True) -> None:
-        self.config = str(Path(config).resolve())
+        self.config = str(resolve_config(config, missing_ok=True).resolve())  # a path or a bundled name
         self.seconds = seconds
         self.command = command
         self.telemetry = telemetry

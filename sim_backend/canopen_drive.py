@@ -22,6 +22,7 @@ from canopen import objectdictionary as odmod
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError, SdoServer
 
+from config import bundled
 from drivers import cia402_framing as f
 
 INF = math.inf
@@ -644,7 +645,7 @@ class DriveOnBus:
         self._t_last = _time.monotonic()
         self._clock = _time.monotonic
         self.lock = threading.RLock()
-        eds = eds_path or str(__import__("pathlib").Path(__file__).resolve().parents[1] / "config" / "eds" / "nctf-emu-vcm.eds")
+        eds = eds_path or str(bundled("eds/nctf-emu-vcm.eds"))
         self.drive = CanopenDrive(self.plant, self.faults, node_id, self.params, eds, self._sync, self._emit,
                                   boot_delay_s=boot_delay_s)
         self._running = True

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from config import bundled, resolve as resolve_config
 from hal.config import from_mapping, read_toml, rng
 from hal.errors import ConfigError, NctfError
 from sim_backend.canopen_drive import CanopenDrive
@@ -59,10 +60,13 @@ class EmulatorFile:
     stage: StageParams = field(default_factory=StageParams)
 
 
-DEFAULT_EDS = Path(__file__).resolve().parents[1] / "config" / "eds" / "nctf-emu-vcm.eds"
+#: the bundled config/eds/nctf-emu-vcm.eds (package data of the `config` package)
+DEFAULT_EDS = bundled("eds/nctf-emu-vcm.eds")
 
 
 def load_emulator_config(path: str | Path) -> EmulatorFile:
+    """`path` is a file, or the name of a bundled config ("emulator", config.resolve)."""
+    path = resolve_config(path, missing_ok=True)
     return from_mapping(EmulatorFile, read_toml(path), str(path))
 
 

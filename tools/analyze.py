@@ -25,9 +25,11 @@ import math
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DESIGN = REPO / "config" / "design" / "sim-default.toml"
-DEFAULT_CONTROLLERS = REPO / "config" / "controllers.toml"
+from config import directory as bundled_config_dir, resolve as resolve_config
+
+#: the bundled config/design/sim-default.toml and config/controllers.toml (package data)
+DEFAULT_DESIGN = bundled_config_dir() / "design" / "sim-default.toml"
+DEFAULT_CONTROLLERS = bundled_config_dir() / "controllers.toml"
 PARTS = ("poles", "stability", "disturbance", "phase-plane", "agreement")
 #: (law, n): CM, AR-CM with lambda = 1/(n beta), the PDDO laws with their DOB
 LAWS = (("cm", None), ("ar-cm", 1), ("ar-cm", 2), ("ar-cm", 3), ("pddo-a", None), ("pddo-b", None))
@@ -40,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), metavar="PART",
                         help=f"parts to run (default: all): {', '.join(PARTS)}")
     parser.add_argument("--design", type=Path, default=None,
-                        help=f"NCTF design TOML (default: {DEFAULT_DESIGN.relative_to(REPO)} if it exists, else paper_design())")
+                        help="NCTF design TOML (default: the bundled config/design/sim-default.toml if it exists, else paper_design())")
     parser.add_argument("--controllers", type=Path, default=DEFAULT_CONTROLLERS, help="PDDO parameters TOML")
     parser.add_argument("--grid", type=int, default=160, help="stability chart grid points per axis")
     parser.add_argument("--beta-t", type=float, default=None, help="beta T of the stability chart (default: the design's)")
@@ -50,9 +52,9 @@ def _design(path: Path | None):
     from controller.design_data import load_design
     from controller.laws.registry import paper_design
     if path is not None:
-        return load_design(path), str(path)
+        return load_design(resolve_config(path)), str(path)
     if DEFAULT_DESIGN.exists():
-        return load_design(DEFAULT_DESIGN), str(DEFAULT_DESIGN.relative_to(REPO))
+        return load_design(DEFAULT_DESIGN), "config/design/sim-default.toml"
     return paper_design(), "paper_design()"
 
 
@@ -355,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
     from tools import analysis_figures as fig
 
     design, source = _design(args.design)
-    pddo = load_pddo_all(args.controllers)
+    pddo = load_pddo_all(resolve_config(args.controllers))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     invoked = len(sys.argv) > 2 and sys.argv[1] == "analyze"      # not when run by `nctf report`

@@ -41,7 +41,8 @@ def bench_sim(seconds_simulated: float = 2.0, repeats: int = 5) -> dict[str, flo
     from controller.laws.pddo import load_pddo_all
     from sim_backend.params import StageParams
     from pathlib import Path
-    design_path = Path("config/design/sim-default.toml")
+    from config import resolve as resolve_config
+    design_path = resolve_config("config/design/sim-default.toml", missing_ok=True)
     if design_path.exists():
         design = load_design(design_path)
     else:

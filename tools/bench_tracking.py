@@ -59,6 +59,8 @@ def _init(design_path: str) -> None:
     from controller.design_data import load_design
     from controller.feedforward import load_feedforward
     from controller.laws.pddo import load_pddo_all
+    from config import resolve as resolve_config
+    design_path = resolve_config(design_path)   # a path, or the bundled file of that name
     _W.update(design=load_design(design_path), ffd=load_feedforward(design_path), pddo=load_pddo_all())
 
 

@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("tools.paper_report", "one report beside the paper: experiment results + linear analysis (md, html)"),
     "bench": ("tools.bench", "benchmarks: law step cost, simulation speed, loop timing, drivers"),
     "serve": ("tools.serve", "run the real-time controller service"),
+    "config": ("tools.config_cmd", "the bundled config files: list them, or print where they are"),
     "client": ("tools.client", "command a running service"),
     "keys": ("tools.keys", "make a CURVE key pair (zmq certificate files) for the service or a client"),
     "record": ("tools.record", "record telemetry from a running service to a file"),

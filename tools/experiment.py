@@ -126,6 +126,9 @@ def run(args: argparse.Namespace) -> int:
     stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
     stage = dataclasses.replace(stage, sensor_noise_m=ec.sensor_noise_m)
     ffd = None
+    from config import resolve as resolve_config
+    args.design = str(resolve_config(args.design, missing_ok=True))
+    args.controllers_config = str(resolve_config(args.controllers_config, missing_ok=True))
     if Path(args.design).exists():
         design = load_design(args.design)
         design_src = args.design

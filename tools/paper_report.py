@@ -16,12 +16,13 @@ import sys
 import tomllib
 from pathlib import Path
 
+from config import directory as bundled_config_dir
 from tools import analyze
 from tools import report as xr   # the experiment tables, claims and figure helpers
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = REPO / "docs" / "results"
-DEFAULT_DESIGN = REPO / "config" / "design" / "sim-default.toml"
+DEFAULT_DESIGN = bundled_config_dir() / "design" / "sim-default.toml"
 DESIGN_FIGURE = REPO / "docs" / "figures" / "design-nct.png"
 #: the paper's Table 1 and Table 2 (its own units; control-law.md converts them)
 PAPER_TABLE1 = {"mass_kg": 10.5, "force_constant_n_per_a": 6.12, "viscous_n_s_per_m": 9.3, "coulomb_n": 0.35}
@@ -38,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--analysis", type=Path, default=None,
                    help="`nctf analyze` output directory (default: run the analysis into OUT/analysis)")
     p.add_argument("--design", type=Path, default=None, help="NCTF design TOML (default: the committed design)")
-    p.add_argument("--paper", type=Path, default=None, help="paper-results.toml (default: ../shared/design/)")
+    p.add_argument("--paper", type=Path, default=None, help="paper-results.toml (default: the bundled controller/data/paper-results.toml)")
 
 
 # -- helpers ---------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import tomllib
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_EVALUATED = "reproduced", "not reproduce
 DEFAULT_RECORD_S = 1.8      # the paper's 1.8 s positioning record (ts = 1.799 s: never settled)
 BAND_M = 100e-9             # the paper's "error < 100 nm" positioning band
 
-PAPER_REL = Path("..") / "shared" / "design" / "paper-results.toml"
+PAPER_TOML = "paper-results.toml"
 
 
 # -- numbers ---------------------------------------------------------------------------
@@ -492,12 +493,9 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
 
 # -- report ----------------------------------------------------------------------------
 def find_paper_toml() -> Path | None:
-    """../shared/design/paper-results.toml from the repository root, then from the cwd."""
-    for base in (Path(__file__).resolve().parents[1], Path.cwd()):
-        p = (base / PAPER_REL).resolve()
-        if p.is_file():
-            return p
-    return None
+    """The paper's published values, package data of `controller` (controller/data/)."""
+    p = Path(str(files("controller") / "data" / PAPER_TOML))
+    return p if p.is_file() else None
 
 
 def _ctrl_key(run: dict) -> str:
@@ -577,10 +575,10 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
 
 
 def _shown_path(path) -> str:
-    """The project's shared/ folder beside the checkout as ../shared/...; others as given."""
-    root = Path(__file__).resolve().parents[1]
+    """Package files relative to the install (controller/data/...); others as given."""
+    root = Path(str(files("controller"))).parent
     p = Path(path).resolve()
-    if p.is_relative_to(root.parent / "shared"):
+    if p.is_relative_to(root):
         return os.path.relpath(p, root)
     return str(path)
 
@@ -635,7 +633,7 @@ def write_report(out_dir: Path | str, paper_toml: Path | str | None = None) -> P
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", help="experiment output directory (with results.json and traces/)")
-    p.add_argument("--paper", default=None, help="paper-results.toml (default: ../shared/design/ from the repo)")
+    p.add_argument("--paper", default=None, help="paper-results.toml (default: the bundled controller/data/paper-results.toml)")
 
 
 def run(args: argparse.Namespace) -> int:

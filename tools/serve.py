@@ -1,4 +1,4 @@
-"""`nctf serve --config config/sim.toml`: the real-time controller service as two
+"""`nctf serve --config sim` (the bundled config/sim.toml, or any deployment file): the real-time controller service as two
 processes, the core (controller.service) and the front-end (controller.frontend) with
 the ZeroMQ endpoints of docs/protocol.md, started and supervised by
 controller.launcher."""
@@ -9,7 +9,9 @@ import argparse
 import sys
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="config/sim.toml", help="deployment TOML file")
+    parser.add_argument("--config", default="sim",
+                        help="deployment TOML file, or the name of a bundled one (sim, emulated, stage-pc; "
+                             "`nctf config list`); default: sim")
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until SIGINT/SIGTERM)")
     parser.add_argument("--command", default=None, help="override [zmq] command endpoint (tcp://127.0.0.1:* for any port)")
     parser.add_argument("--telemetry", default=None, help="override [zmq] telemetry endpoint")

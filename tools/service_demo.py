@@ -1,4 +1,4 @@
-"""The main job (`nctf demo`): start `nctf serve --config config/sim.toml` as a
+"""The main job (`nctf demo`): start `nctf serve --config sim` (config/sim.toml) as a
 subprocess (the service on the in-process emulated stage), and as a client: enable,
 run the paper's 1 mm step, a 2 mm / 10 mm/s / 0.5 m/s^2 move (with the deployment's
 feedforward setting, [loop] feedforward) and a 1 mm / 0.5 Hz sine, record the telemetry, print the
@@ -19,18 +19,15 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/demo", help="directory for traces and plots")
-    parser.add_argument("--config", default=str(ROOT / "config" / "sim.toml"))
+    parser.add_argument("--config", default="sim", help="deployment TOML file or bundled config name (default: sim)")
 
 
 def _start(config: str, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "serve", "--config", config,
                              "--command", "tcp://127.0.0.1:*", "--telemetry", "tcp://127.0.0.1:*",
-                             "--log-file", str(log)], cwd=ROOT)
+                             "--log-file", str(log.resolve())])
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         if log.exists():
@@ -71,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from tools.record import save
 
     out = Path(getattr(args, "out", None) or "out/demo")
-    config = getattr(args, "config", None) or str(ROOT / "config" / "sim.toml")
+    config = getattr(args, "config", None) or "sim"
     out.mkdir(parents=True, exist_ok=True)
     log = out / "serve.log"
     log.write_text("")

@@ -15,13 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from config import bundled
 from hal import config as cfg
 from hal.config import rng
 from controller.laws.base import Law
 from controller.laws.filters import FilteredDerivative, tustin_lowpass2, tustin_lowpass2_s2
 
-#: config/controllers.toml relative to the repository root
-DEFAULT_CONTROLLERS_TOML = Path(__file__).resolve().parents[2] / "config" / "controllers.toml"
+#: the bundled config/controllers.toml (package data of the `config` package)
+DEFAULT_CONTROLLERS_TOML = bundled("controllers.toml")
 
 
 @dataclass(frozen=True)
