@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # The environment is exactly requirements.lock (every package pinned, with hashes);
 # the project itself is installed on top without resolving anything again.
 # `make lock` regenerates the lock from pyproject.toml's ranges (needs network).
-LOCK_CMD := uv pip compile pyproject.toml build-requirements.in --extra dev \
+LOCK_CMD := uv pip compile pyproject.toml build-requirements.in --extra dev --extra report \
 	--python-version 3.11 --python-platform x86_64-manylinux_2_28 \
 	--generate-hashes --no-header -o requirements.lock
 

@@ -468,7 +468,7 @@ def write(out: Path, results_dir: Path, an_dir: Path, design_path: Path, paper_p
           command: str) -> Path:
     from controller.design_data import load_design
     from controller.laws.pddo import load_pddo_all
-    from tools.markdown_html import write_html
+    from tools.report_html import write_html
 
     out.mkdir(parents=True, exist_ok=True)
     figdir = out / "figures"
@@ -526,8 +526,8 @@ def _shown(path: Path | None) -> str:
 
 
 def _slug(text: str) -> str:
-    from tools.markdown_html import slug
-    return slug(text, {})
+    from tools.report_html import slug
+    return slug(text)
 
 
 def run(args: argparse.Namespace) -> int:
