@@ -23,6 +23,7 @@ import numpy as np
 from controller.design_data import NctfDesign
 from controller.laws.filters import tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.pddo import PddoParams
+from sim_backend.params import CONDITIONS as STAGE_CONDITIONS
 
 PERIOD_S = 400e-6
 
@@ -54,11 +55,14 @@ NOMINAL = PlantModel()
 
 #: the linear part of section 4's conditions (sim_backend.params.CONDITIONS): Coulomb
 #: friction is not in the linear model, so friction x4 / viscous x2 is viscous x2 here
-CONDITION_PLANTS: dict[str, PlantModel] = {
-    "default": NOMINAL,
-    "mass_x2": NOMINAL.with_mass_scale(2.0),
-    "friction_x4": NOMINAL.with_viscous_scale(2.0),
-}
+def _linear_condition(scales: dict[str, float]) -> PlantModel:
+    unknown = set(scales) - {"mass_scale", "viscous_scale", "coulomb_scale"}
+    if unknown:
+        raise ValueError(f"condition scales {sorted(unknown)} have no linear counterpart here")
+    return NOMINAL.with_mass_scale(scales.get("mass_scale", 1.0)).with_viscous_scale(scales.get("viscous_scale", 1.0))
+
+
+CONDITION_PLANTS: dict[str, PlantModel] = {name: _linear_condition(s) for name, s in STAGE_CONDITIONS.items()}
 
 
 # -- building blocks -----------------------------------------------------------------

@@ -22,13 +22,12 @@ from sim_backend.params import StageParams
 
 from controller.supervisor import Limits
 
-LAW_CHOICES = ("ar-cm", "cm", "pddo-a", "pddo-b")
-
 
 @dataclass(frozen=True)
 class LoopSection:
     backend: Literal["sim", "hw"] = "sim"
     period_s: float = field(default=400e-6, metadata=rng(50e-6, 0.1, "loop period T"))
+    #: a Literal for the strict loader: controller.laws.base.LAW_NAMES (tests/test_single_source.py)
     controller: Literal["ar-cm", "cm", "pddo-a", "pddo-b"] = "ar-cm"
     #: NCTF design file; if it does not exist the paper's design is used (logged)
     design: str = "design/sim-default.toml"

@@ -26,6 +26,13 @@ def pi_gains(zeta: float, wn_rad_per_s: float, k_m_per_s2_per_a: float) -> tuple
     return 2.0 * zeta * wn_rad_per_s / k_m_per_s2_per_a, wn_rad_per_s ** 2 / k_m_per_s2_per_a
 
 
+def stopping_distance_m(v: float, mass_kg: float, cn: float, fc: float) -> float:
+    """Distance to stop from speed v >= 0 with zero input, M v' = -cn v - Fc (eq. 1 with
+    i = 0; cn > 0, Fc > 0): the NCT of the paper's design and the open-loop experiment's
+    coasting part."""
+    return (mass_kg / cn) * (v - (fc / cn) * math.log1p(cn * v / fc))
+
+
 @dataclass(frozen=True)
 class NctfDesign:
     beta_1_per_s: float = field(metadata=rng(1e-3, 1e6, "NCT slope near the origin"))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from controller.design_data import NctfDesign, pi_gains
+from controller.design_data import NctfDesign, pi_gains, stopping_distance_m
 from hal.errors import DesignError
 
 
@@ -57,7 +57,7 @@ def plan_pulse(*, mass_kg: float, force_constant_n_per_a: float, viscous_n_s_per
     v0 = peak_speed_m_per_s
     # coasting with zero input: m v' = -cn v - fc, stopping distance and time
     if cn > 0 and fc > 0:
-        s_dec = (m / cn) * (v0 - (fc / cn) * math.log1p(cn * v0 / fc))
+        s_dec = stopping_distance_m(v0, m, cn, fc)
         t_dec = (m / cn) * math.log1p(cn * v0 / fc)
     elif fc > 0:
         s_dec = m * v0 * v0 / (2 * fc)

@@ -16,7 +16,7 @@ from hal.interfaces import ACTIVE, Axis
 
 from controller.feedforward import Feedforward
 from controller.laws.base import Law
-from controller.recorder import FLAG_ACTIVE, FLAG_FAULT, Recorder
+from controller.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, Recorder
 from controller.supervisor import Supervisor
 from controller.trajectory import Reference
 
@@ -151,7 +151,7 @@ class ControlLoop:
         flags = FLAG_ACTIVE if axis.state == ACTIVE else 0
         code = sup.fault_code
         if code != FAULT_NONE:
-            flags |= FLAG_FAULT | (code << 8)
+            flags |= FLAG_FAULT | (code << FLAG_CODE_SHIFT)
         self.recorder.record(k, t_s, xr, x, i, law.u_p1, law.u_p2, law.integral, law.ff_a, late_s, compute_s,
                              flags)
         self.x_m = x

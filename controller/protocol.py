@@ -15,6 +15,8 @@ from typing import Any, Callable
 import msgpack
 import numpy as np
 
+from controller.laws.base import LAW_NAMES  # noqa: F401  (protocol.LAW_NAMES: the one list)
+from controller.recorder import CHANNELS
 from hal.errors import NctfError
 
 VERSION = 1
@@ -30,8 +32,6 @@ FORBIDDEN = "forbidden"  # the client's role does not allow the command (control
 LOCKED = "locked"      # the command needs control, and this client does not hold it
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL, BUSY,
                FORBIDDEN, LOCKED)
-
-LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
 
 F = "float"      # a finite real number (msgpack int or float, not bool)
 S = "str"
@@ -290,10 +290,7 @@ def error_reply(rid: Any, code: str, message: str) -> dict[str, Any]:
 
 # -- telemetry ------------------------------------------------------------------------
 #: channels of a tlm batch, in order: name -> dtype (little-endian)
-TLM_DTYPES: dict[str, str] = {
-    "k": "<i8", "t": "<f8", "xr": "<f8", "x": "<f8", "e": "<f8", "i": "<f8",
-    "u_p1": "<f8", "u_p2": "<f8", "integral": "<f8", "i_ff": "<f8", "late": "<f8", "compute": "<f8", "flags": "<u4",
-}
+TLM_DTYPES: dict[str, str] = {name: dtype for name, (dtype, _) in CHANNELS.items()}
 
 
 def encode_tlm(seq: int, k0: int, n: int, dt_s: float, arrays: dict[str, np.ndarray], start: int) -> bytes:

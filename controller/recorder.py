@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-#: channel -> (dtype, unit)
+#: channel -> (dtype, unit): the one list of the telemetry channels, in wire order; the
+#: protocol's tlm batches (controller.protocol.TLM_DTYPES) and recorded files
+#: (tools/record.py) take it from here, docs/protocol.md's table is checked against it
+#: (tests/test_single_source.py)
 CHANNELS: dict[str, tuple[str, str]] = {
     "k": ("<i8", "tick index"),
     "t": ("<f8", "s, loop time of the tick's deadline"),
@@ -24,9 +27,12 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "flags": ("<u4", "bit 0 active, bit 1 fault, bit 2 overrun skipped before, bits 8-15 fault code"),
 }
 
+#: bits of the `flags` channel
 FLAG_ACTIVE = 1
 FLAG_FAULT = 2
-FLAG_OVERRUN = 4
+FLAG_OVERRUN = 4          # periods were skipped just before this tick
+FLAG_CODE_SHIFT = 8       # bits 8-15: the fault code (hal.errors)
+FLAG_CODE_MASK = 0xFF << FLAG_CODE_SHIFT
 
 
 class Recorder:

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from config import directory as bundled_config_dir, resolve as resolve_config
+from sim_backend.params import CONDITIONS as _STAGE_CONDITIONS
 
 #: the bundled config/design/sim-default.toml and config/controllers.toml (package data)
 DEFAULT_DESIGN = bundled_config_dir() / "design" / "sim-default.toml"
@@ -33,7 +34,7 @@ DEFAULT_CONTROLLERS = bundled_config_dir() / "controllers.toml"
 PARTS = ("poles", "stability", "disturbance", "phase-plane", "agreement")
 #: (law, n): CM, AR-CM with lambda = 1/(n beta), the PDDO laws with their DOB
 LAWS = (("cm", None), ("ar-cm", 1), ("ar-cm", 2), ("ar-cm", 3), ("pddo-a", None), ("pddo-b", None))
-CONDITIONS = ("default", "mass_x2", "friction_x4")
+CONDITIONS = tuple(_STAGE_CONDITIONS)      # section 4's conditions, sim_backend.params
 PAPER_FIG4C_WN_RAD_PER_S = 25.0     # section 3.4: "the used wn is 25 rad/s"
 
 

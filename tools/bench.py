@@ -20,6 +20,8 @@ import statistics
 import sys
 import time
 
+from controller.laws.base import LAW_NAMES
+
 WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth")
 
 
@@ -51,7 +53,7 @@ def bench_sim(seconds_simulated: float = 2.0, repeats: int = 5) -> dict[str, flo
     pddo = load_pddo_all()
     stage = StageParams(sensor_noise_m=1e-9)
     results = {}
-    for ctrl in ("ar-cm", "cm", "pddo-a", "pddo-b"):
+    for ctrl in LAW_NAMES:
         walls = []
         for r in range(repeats):
             spec = RunSpec("bench", "default", "step_1mm", ctrl, r)
@@ -100,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         res = bench_sim()
         print(f"# closed-loop simulation speed (1 mm step, 1.8 s simulated, median of 5), {machine()}")
         print("| law | simulated s per wall s | us per tick (plant + law + loop) |\n|---|---|---|")
-        for ctrl in ("ar-cm", "cm", "pddo-a", "pddo-b"):
+        for ctrl in LAW_NAMES:
             print(f"| {ctrl} | {res[ctrl]:.1f} | {res[ctrl + '_us_per_tick']:.1f} |")
         from sim_backend.params import StageParams
         print(f"\nplant: one advance(400 us) with {StageParams().substeps} sub-steps: {res['plant_sliding_us']:.2f} us sliding, "

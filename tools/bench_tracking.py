@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_backend.params import CONDITIONS as _STAGE_CONDITIONS
+
 from controller.experiments import INPUTS, Input
 
 #: the moves of issue 14 and the paper's two sines
@@ -35,7 +37,7 @@ SINES = ("sine_1mm_0p5hz", "sine_50um_1hz")
 LABEL = {"move_2mm_10mmps": "move 2 mm, 10 mm/s, 0.5 m/s^2", "move_2mm_5mmps": "move 2 mm, 5 mm/s, 0.1 m/s^2",
          "move_10mm_50mmps": "move 10 mm, 50 mm/s, 1 m/s^2", "sine_1mm_0p5hz": "sine 1 mm, 0.5 Hz",
          "sine_50um_1hz": "sine 50 um, 1 Hz"}
-CONDITIONS = ("default", "mass_x2", "friction_x4")
+CONDITIONS = tuple(_STAGE_CONDITIONS)      # section 4's conditions, sim_backend.params
 LAWS = ("ar-cm", "pddo-b")
 #: the paper's AR-CM tracking figures at the default condition (Table 5), um
 PAPER_AR_CM = {"sine_1mm_0p5hz": (1.26, 0.225), "sine_50um_1hz": (1.13, 0.341)}

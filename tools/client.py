@@ -44,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=float, default=None)
     p.add_argument("--offset", type=float, default=None, help="m (default: the present reference)")
     p = sub.add_parser("controller", help="switch the control law")
-    p.add_argument("name", choices=["ar-cm", "cm", "pddo-a", "pddo-b"])
+    from controller.laws.base import LAW_NAMES
+    p.add_argument("name", choices=LAW_NAMES)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--ff", dest="feedforward", action="store_true", default=None,
                    help="switch the feedforward from the reference on (beyond the paper)")

@@ -22,12 +22,13 @@ from controller.experiments import INPUTS, RunSpec, run_closed_loop, run_metrics
 from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import paper_design
 from hal import config as cfg
+from controller.laws.base import LAW_NAMES
 from sim_backend.params import CONDITIONS, StageParams
 
 DEFAULT_DESIGN = "config/design/sim-default.toml"
 #: the paper's four controllers, then two beyond the paper (feedforward from the reference,
 #: controller.feedforward); the report marks those
-PAPER_CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")
+PAPER_CONTROLLERS = LAW_NAMES
 FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
 CONTROLLERS = PAPER_CONTROLLERS + FF_CONTROLLERS
 
@@ -37,7 +38,7 @@ class ExperimentConfig:
     reps: int = dataclasses.field(default=5, metadata=cfg.rng(1, 100, "repetitions per case"))
     sensor_noise_m: float = dataclasses.field(default=1.0e-9, metadata=cfg.rng(0.0, 1e-6, "interferometer noise rms"))
     period_s: float = dataclasses.field(default=400e-6, metadata=cfg.rng(1e-5, 1e-2, "sampling period"))
-    conditions: list[str] = dataclasses.field(default_factory=lambda: ["default", "mass_x2", "friction_x4"])
+    conditions: list[str] = dataclasses.field(default_factory=lambda: list(CONDITIONS))
     positioning_inputs: list[str] = dataclasses.field(default_factory=lambda: ["step_1mm", "step_5mm"])
     tracking_inputs: list[str] = dataclasses.field(default_factory=lambda: ["sine_1mm_0p5hz", "sine_50um_1hz"])
     lambda_inputs: list[str] = dataclasses.field(default_factory=lambda: ["step_0p1mm", "sine_1mm_1hz"])

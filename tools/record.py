@@ -17,8 +17,10 @@ import numpy as np
 
 from tools.client import add_endpoint_arguments, make_client
 
-UNITS = {"k": "tick index", "t": "s", "xr": "m", "x": "m", "e": "m", "i": "A", "u_p1": "law term", "u_p2": "law term",
-         "integral": "A", "late": "s", "compute": "s", "flags": "bits: 0 active, 1 fault, 2 overrun, 8-15 fault code"}
+from controller.recorder import CHANNELS
+
+#: channel -> unit (and meaning), written into each file: controller.recorder.CHANNELS
+UNITS = {name: unit for name, (_, unit) in CHANNELS.items()}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

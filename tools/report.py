@@ -16,7 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")          # the paper's four (the claims are about these)
+from controller.laws.base import LAW_NAMES
+from controller.recorder import FLAG_CODE_SHIFT, FLAG_FAULT
+from sim_backend.params import CONDITIONS as STAGE_CONDITIONS
+
+CONTROLLERS = LAW_NAMES          # the paper's four (the claims are about these)
 #: beyond the paper: the same laws with the feedforward from the reference (controller.feedforward)
 FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
 ALL_CONTROLLERS = CONTROLLERS + FF_CONTROLLERS
@@ -26,7 +30,7 @@ COLOR = {"ar-cm": "C3", "cm": "C0", "pddo-a": "C2", "pddo-b": "C1", "ar-cm+ff": 
 #: the note every table and figure with the * controllers carries
 BEYOND = ("* beyond the paper: the law with the feedforward from the reference and the friction identified "
           "from the design's open-loop record (controller/feedforward.py); the paper has no such controller")
-CONDITIONS = ("default", "mass_x2", "friction_x4")
+CONDITIONS = tuple(STAGE_CONDITIONS)      # section 4's conditions, sim_backend.params
 COND_LABEL = {"default": "default", "mass_x2": "mass x2", "friction_x4": "friction x4"}
 STEPS = ("step_1mm", "step_5mm")
 SINES = ("sine_1mm_0p5hz", "sine_50um_1hz")
@@ -516,9 +520,9 @@ def scan_faults(out: Path, runs: list[dict]) -> dict[str, str]:
             continue
         with np.load(p) as z:
             flags = z["flags"]
-            bad = np.flatnonzero(flags & 2)
+            bad = np.flatnonzero(flags & FLAG_FAULT)
             if bad.size:
-                code = int(flags[bad[0]]) >> 8 & 0xFF
+                code = int(flags[bad[0]]) >> FLAG_CODE_SHIFT & 0xFF
                 found[r["run_id"]] = f"fault {FAULT_NAMES.get(code, code)} from t = {fmt(float(z['t'][bad[0]]))} s"
     return found
 

@@ -20,8 +20,14 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 
 
+#: the control laws by protocol name: the one list (registry, protocol, deployment
+#: config, command line, experiments); deploy_config's Literal repeats it, and
+#: tests/test_single_source.py fails when the two disagree
+LAW_NAMES: tuple[str, ...] = ("ar-cm", "cm", "pddo-a", "pddo-b")
+
+
 class Law(ABC):
-    #: protocol name: "ar-cm", "cm", "pddo-a", "pddo-b"
+    #: protocol name, one of LAW_NAMES
     name: str = ""
 
     def __init__(self, period_s: float, current_limit_a: float) -> None:

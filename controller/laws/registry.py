@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import math
 
-from controller.design_data import NctfDesign, pi_gains
-from controller.laws.base import Law
+from controller.design_data import NctfDesign, pi_gains, stopping_distance_m
+from controller.laws.base import LAW_NAMES, Law
 from hal.errors import ConfigError
 
-LAW_NAMES = ("ar-cm", "cm", "pddo-a", "pddo-b")
+# LAW_NAMES is defined in controller.laws.base (imported above) and re-exported here
 
 
 def make_law(name: str, *, design: NctfDesign, pddo: dict, period_s: float, current_limit_a: float) -> Law:
@@ -27,9 +27,7 @@ def make_law(name: str, *, design: NctfDesign, pddo: dict, period_s: float, curr
     raise ConfigError(f"unknown control law {name!r}; known laws: {', '.join(LAW_NAMES)}")
 
 
-def _stopping_distance_m(v: float, mass_kg: float, cn: float, fc: float) -> float:
-    """Distance to stop from speed v with zero input: M v' = -cn v - Fc."""
-    return (mass_kg / cn) * (v - (fc / cn) * math.log1p(cn * v / fc))
+_stopping_distance_m = stopping_distance_m   # the one definition is controller.design_data's
 
 
 def paper_design(

@@ -1,0 +1,63 @@
+"""One source of truth (issue 13): where a fact must be repeated (a Literal type for the
+strict config loader, the tables of the docs), these tests fail when the copies and the
+one definition disagree."""
+
+from __future__ import annotations
+
+import re
+import typing
+from pathlib import Path
+
+from controller import analysis, deploy_config, protocol
+from controller.laws import registry
+from controller.laws.base import LAW_NAMES
+from controller.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
+from sim_backend.params import CONDITIONS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_law_names_one_list() -> None:
+    hint = typing.get_type_hints(deploy_config.LoopSection)["controller"]
+    assert typing.get_args(hint) == LAW_NAMES
+    assert registry.LAW_NAMES is LAW_NAMES and protocol.LAW_NAMES is LAW_NAMES
+    # docs/protocol.md's `controller` command lists the same names
+    row = next(ln for ln in (ROOT / "docs" / "protocol.md").read_text().splitlines() if ln.startswith("| `controller` |"))
+    named = re.findall(r"`([a-z]+(?:-[a-z]+)?)`", row.split("|")[2].split(";")[0])
+    assert tuple(named[1:]) == LAW_NAMES, named   # named[0] is the argument `name`
+
+
+def test_telemetry_channels_one_list() -> None:
+    assert protocol.TLM_DTYPES == {n: dt for n, (dt, _) in CHANNELS.items()}
+    assert list(protocol.TLM_DTYPES) == list(CHANNELS)
+    from tools.record import UNITS
+    assert list(UNITS) == list(CHANNELS)
+    # docs/protocol.md's tlm table: the same channels, in order, with the same dtypes
+    rows = [ln for ln in (ROOT / "docs" / "protocol.md").read_text().splitlines()
+            if re.match(r"^\| `[a-z_0-9]+`(, `[a-z_0-9]+`)* \| `<[a-z0-9]+`", ln)]
+    documented = []
+    for ln in rows:
+        names, dtype = ln.split("|")[1], ln.split("|")[2].strip().strip("`")
+        documented += [(n, dtype) for n in re.findall(r"`([a-z_0-9]+)`", names)]
+    assert documented == [(n, dt) for n, (dt, _) in CHANNELS.items()]
+    flags_row = next(ln for ln in rows if ln.startswith("| `flags` |"))
+    assert (FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN, FLAG_CODE_SHIFT) == (1 << 0, 1 << 1, 1 << 2, 8)
+    for text in ("bit 0 active", "bit 1 fault", "bit 2 overrun", "bits 8-15 fault code"):
+        assert text in flags_row and text in CHANNELS["flags"][1]
+
+
+def test_conditions_one_list() -> None:
+    assert list(analysis.CONDITION_PLANTS) == list(CONDITIONS)
+    nominal = analysis.NOMINAL
+    for name, scales in CONDITIONS.items():
+        pl = analysis.CONDITION_PLANTS[name]
+        assert pl.mass_kg == nominal.mass_kg * scales.get("mass_scale", 1.0)
+        assert pl.viscous_n_s_per_m == nominal.viscous_n_s_per_m * scales.get("viscous_scale", 1.0)
+    from tools import analyze, report
+    assert analyze.CONDITIONS == report.CONDITIONS == tuple(CONDITIONS)
+
+
+def test_stopping_distance_one_definition() -> None:
+    from controller import design_data, design_procedure
+    assert registry._stopping_distance_m is design_data.stopping_distance_m
+    assert design_procedure.stopping_distance_m is design_data.stopping_distance_m
