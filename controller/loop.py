@@ -1,5 +1,5 @@
 """The fixed-period control loop: the tick that the real-time service and the virtual
-clock both run (architecture.md, "The tick"):
+clock both run (docs/service.md, "The core's loop"):
 
     x = axis.read(); xr = reference.next(t); [law.ff_a = feedforward.current(ahead)];
     i = law.step(xr, x);

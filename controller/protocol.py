@@ -1,4 +1,4 @@
-"""The wire protocol of the service (docs/protocol.md; design: shared protocol.md):
+"""The wire protocol of the service (docs/protocol.md):
 request decoding and strict validation, the error codes, msgpack replies, and the
 telemetry batch encoding/decoding. Pure functions, no sockets: the service, the
 client and the tests share them.

@@ -1,4 +1,4 @@
-"""Framing of the laser-interferometer axis readout (devices.md): bytes <-> values, no
+"""Framing of the laser-interferometer axis readout (docs/devices.md): bytes <-> values, no
 transport. The position is x = count * lambda_vac / (n_air * electronics * fold), the
 1.24 nm sensor of the paper (section 4, the plant output y of eq. 1).
 

@@ -51,7 +51,7 @@ class Faults:
 
 
 class InterferometerBoard:
-    """Answers the request bytes of devices.md from the plant's interferometer count."""
+    """Answers the request bytes of docs/devices.md from the plant's interferometer count."""
 
     def __init__(self, plant: Any, faults: Faults, identity: str,
                  sync: Callable[[float], None], emit: Callable[[bytes, float], None]) -> None:

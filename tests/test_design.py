@@ -70,7 +70,7 @@ def test_delta_block_and_gains(designed):
     assert design.lambda_s == pytest.approx(1 / (3 * design.beta_1_per_s))
     assert design.kp_a_s_per_m == pytest.approx(2 * design.zeta * design.wn_rad_per_s / k)
     assert design.ki_a_per_m == pytest.approx(design.wn_rad_per_s**2 / k)
-    # Table 2 in SI (control-law.md): Kp ~ 88.7 A s/m, Ki ~ 3590 A/m
+    # Table 2 in SI (docs/control-laws.md "Table 2 in SI"): Kp ~ 88.7 A s/m, Ki ~ 3590 A/m
     assert design.kp_a_s_per_m == pytest.approx(88.7, rel=0.02)
     assert design.ki_a_per_m == pytest.approx(3590, rel=0.02)
 

@@ -384,7 +384,7 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
 
 def test_a_killed_service_leaves_the_drive_disabled_by_its_watchdog(stack):
     """A crash the process cannot handle (SIGKILL: no finally, no signal handler): the
-    drive's own RPDO watchdog (devices.md; 50 ms in the emulator's config) disables the
+    drive's own RPDO watchdog (docs/devices.md; 50 ms in the emulator's config) disables the
     output and raises EMCY 0x8250, so the coil carries no current."""
     ctl = stack["ctl"]
     c = Client(stack["command"], stack["telemetry"], timeout_s=10, ctx=stack["ctx"])

@@ -105,7 +105,7 @@ def test_paper_design_numbers():
     assert d.kp_a_s_per_m == pytest.approx(2 * 0.565 * 45.74 / k) == pytest.approx(88.68, abs=0.01)
     assert d.ki_a_per_m == pytest.approx(45.74**2 / k) == pytest.approx(3589.5, abs=0.1)
     assert d.td_s == pytest.approx(1 / 220) and d.lambda_s == pytest.approx(1 / 330)
-    # control-law.md sanity figures: e_L ~ 5.5 um at e' ~ 0.6 mm/s; 30 mm/s stops in ~ 9 mm
+    # docs/control-laws.md (paper_design) sanity figures: e_L ~ 5.5 um at e' ~ 0.6 mm/s; 30 mm/s stops in ~ 9 mm
     e_l, v_l = d.nct_e_m[1], d.nct_de_m_per_s[1]
     assert v_l == pytest.approx(110.0 * e_l)
     assert 5.3e-6 < e_l < 5.8e-6 and 0.58e-3 < v_l < 0.64e-3

@@ -139,7 +139,7 @@ def test_free_deceleration_distance(condition: str, v0: float) -> None:
 
 
 def test_sanity_figure_of_design_note() -> None:
-    # control-law.md: from about 30 mm/s with zero input, about 9 mm
+    # docs/control-laws.md (paper_design): from about 30 mm/s with zero input, about 9 mm
     st = stage_for()
     st.velocity_m_per_s = 0.03
     run(st, 2.0)

@@ -1,6 +1,6 @@
 """tools/report.py: tables carry our numbers next to the paper's, each claim check gives
 the right verdict on numbers built to pass and to fail it, the filtered derivative of
-the phase-plane figure is the D(z) of control-law.md."""
+the phase-plane figure is the D(z) of docs/control-laws.md."""
 
 from __future__ import annotations
 

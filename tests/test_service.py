@@ -1,5 +1,5 @@
 """The service in-process (sim backend, virtual clock): every error code of
-protocol.md leaves the loop running and the stage exactly as it was (bit-for-bit
+docs/protocol.md leaves the loop running and the stage exactly as it was (bit-for-bit
 against a twin service that never saw the request); commands drive the reference as
 documented; controller switching rules; the shutdown paths leave zero current."""
 

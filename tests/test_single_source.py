@@ -61,3 +61,20 @@ def test_stopping_distance_one_definition() -> None:
     from controller import design_data, design_procedure
     assert registry._stopping_distance_m is design_data.stopping_distance_m
     assert design_procedure.stopping_distance_m is design_data.stopping_distance_m
+
+
+def test_comments_name_files_that_exist() -> None:
+    """Every docs/*.md that the code, configs and tests name exists; the starting design's
+    file names (outside the checkout) are not cited as if they were the project's."""
+    missing, stale = [], []
+    for top in ("controller", "hal", "drivers", "sim_backend", "tools", "config", "tests"):
+        for path in (ROOT / top).rglob("*"):
+            if path.suffix not in (".py", ".toml") or path.name == "test_single_source.py":
+                continue
+            text = path.read_text()
+            missing += [f"{path.relative_to(ROOT)}: {m}" for m in re.findall(r"docs/[\w-]+\.md", text)
+                        if not (ROOT / m).is_file()]
+            stale += [f"{path.relative_to(ROOT)}: {m}" for m in re.findall(r"(?<![\w/-])(?:architecture|control-law)\.md|shared protocol\.md", text)]
+    assert not missing and not stale, missing + stale
+    for hw in (ROOT / "config").glob("hw-*.toml"):
+        assert "merges" not in hw.read_text(), hw.name

@@ -24,12 +24,12 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = REPO / "docs" / "results"
 DEFAULT_DESIGN = bundled_config_dir() / "design" / "sim-default.toml"
 DESIGN_FIGURE = REPO / "docs" / "figures" / "design-nct.png"
-#: the paper's Table 1 and Table 2 (its own units; control-law.md converts them)
+#: the paper's Table 1 and Table 2 (its own units; docs/control-laws.md "Table 2 in SI" converts them)
 PAPER_TABLE1 = {"mass_kg": 10.5, "force_constant_n_per_a": 6.12, "viscous_n_s_per_m": 9.3, "coulomb_n": 0.35}
 PAPER_TABLE2 = {"cm": {"beta": 110, "kp": 0.25, "ki": 10.12}, "ar-cm": {"beta": 110, "lambda": 0.003, "kp": 0.25,
                                                                          "ki": 10.12},
                 "pddo-a": {"kp": 20.57, "kd": 0.6}, "pddo-b": {"kp": 70.57, "kd": 0.5}}
-SI_PER_PAPER_UNIT = 206.7 / 0.5829      # control-law.md: the paper's K = 206.7 against Kf/M = 0.5829
+SI_PER_PAPER_UNIT = 206.7 / 0.5829      # docs/control-laws.md "Table 2 in SI": the paper's K = 206.7 against Kf/M = 0.5829
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -130,7 +130,7 @@ def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
               f"the paper and was calibrated once (`docs/emulated-stage.md`); {ident_s}.", ""]
     lines += ["## Table 2: controller parameters", "",
               "The paper's Table 2 is in its own units (K = 206.7 per unit input); ours are SI with the current "
-              f"command in A. The factor between them is {SI_PER_PAPER_UNIT:.1f} (`control-law.md`), which keeps "
+              f"command in A. The factor between them is {SI_PER_PAPER_UNIT:.1f} (`docs/control-laws.md`), which keeps "
               "the loop dynamics identical.", ""]
     rows = [["CM / AR-CM NCTF", "beta, 1/s", "110", _g(design.beta_1_per_s)],
             ["AR-CM NCTF", "lambda, s", "0.003", f"{design.lambda_s:.5f} (1/(n beta), n = {design.n})"],

@@ -347,7 +347,7 @@ def lambda_table(results: dict) -> list[str]:
 
 # -- figures ---------------------------------------------------------------------------
 def filtered_derivative(v: np.ndarray, period_s: float, td_s: float) -> np.ndarray:
-    """D(z) = (z - 1) / ((T + Td) z - Td) (control-law.md), started at rest."""
+    """D(z) = (z - 1) / ((T + Td) z - Td) (docs/control-laws.md "Filtered derivative"), started at rest."""
     from scipy.signal import lfilter
     dv = np.diff(v, prepend=v[0])
     return lfilter([1.0], [period_s + td_s, -td_s], dv)

@@ -2,7 +2,7 @@
 
 FilteredDerivative is the D(z) of eq. 3 (backward difference with a first-order
 filter); Biquad with the two Tustin constructors gives the second-order Q(z) and
-Q(z)*s^2 of the PDDO disturbance observer (control-law.md "PDDO").
+Q(z)*s^2 of the PDDO disturbance observer (docs/control-laws.md "PDDO").
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """PD control with a discrete disturbance observer (the paper's PDDO-A / PDDO-B
-comparison controllers, section 4 and Table 2; control-law.md "PDDO").
+comparison controllers, section 4 and Table 2; docs/control-laws.md "PDDO").
 
     i_PD  = Kp e + Kd e'                             e' = D{e}, D(z) of eq. 3
     d_hat = (Mn/Kfn) Qs2{x} - Q{i_prev - i_ffd}      lumped disturbance, in A
