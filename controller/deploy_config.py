@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from config import resolve as resolve_config
 from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
@@ -21,13 +22,12 @@ from sim_backend.params import StageParams
 
 from controller.supervisor import Limits
 
-LAW_CHOICES = ("ar-cm", "cm", "pddo-a", "pddo-b")
-
 
 @dataclass(frozen=True)
 class LoopSection:
     backend: Literal["sim", "hw"] = "sim"
     period_s: float = field(default=400e-6, metadata=rng(50e-6, 0.1, "loop period T"))
+    #: a Literal for the strict loader: controller.laws.base.LAW_NAMES (tests/test_single_source.py)
     controller: Literal["ar-cm", "cm", "pddo-a", "pddo-b"] = "ar-cm"
     #: NCTF design file; if it does not exist the paper's design is used (logged)
     design: str = "design/sim-default.toml"
@@ -208,5 +208,6 @@ def _replace(obj: DeployConfig, **kw: Any) -> DeployConfig:
 
 
 def load(path: str | Path) -> DeployConfig:
-    path = Path(path)
+    """`path` is a file, or the name of a bundled config ("sim", config.resolve)."""
+    path = resolve_config(path, missing_ok=True)
     return from_mapping(cfg.read_toml(path), str(path), str(path.parent))

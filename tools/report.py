@@ -11,11 +11,16 @@ import json
 import math
 import sys
 import tomllib
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
 
-CONTROLLERS = ("ar-cm", "cm", "pddo-a", "pddo-b")          # the paper's four (the claims are about these)
+from controller.laws.base import LAW_NAMES
+from controller.recorder import FLAG_CODE_SHIFT, FLAG_FAULT
+from sim_backend.params import CONDITIONS as STAGE_CONDITIONS
+
+CONTROLLERS = LAW_NAMES          # the paper's four (the claims are about these)
 #: beyond the paper: the same laws with the feedforward from the reference (controller.feedforward)
 FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
 ALL_CONTROLLERS = CONTROLLERS + FF_CONTROLLERS
@@ -25,7 +30,7 @@ COLOR = {"ar-cm": "C3", "cm": "C0", "pddo-a": "C2", "pddo-b": "C1", "ar-cm+ff": 
 #: the note every table and figure with the * controllers carries
 BEYOND = ("* beyond the paper: the law with the feedforward from the reference and the friction identified "
           "from the design's open-loop record (controller/feedforward.py); the paper has no such controller")
-CONDITIONS = ("default", "mass_x2", "friction_x4")
+CONDITIONS = tuple(STAGE_CONDITIONS)      # section 4's conditions, sim_backend.params
 COND_LABEL = {"default": "default", "mass_x2": "mass x2", "friction_x4": "friction x4"}
 STEPS = ("step_1mm", "step_5mm")
 SINES = ("sine_1mm_0p5hz", "sine_50um_1hz")
@@ -40,7 +45,7 @@ REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_EVALUATED = "reproduced", "not reproduce
 DEFAULT_RECORD_S = 1.8      # the paper's 1.8 s positioning record (ts = 1.799 s: never settled)
 BAND_M = 100e-9             # the paper's "error < 100 nm" positioning band
 
-PAPER_REL = Path("..") / "shared" / "design" / "paper-results.toml"
+PAPER_TOML = "paper-results.toml"
 
 
 # -- numbers ---------------------------------------------------------------------------
@@ -342,7 +347,7 @@ def lambda_table(results: dict) -> list[str]:
 
 # -- figures ---------------------------------------------------------------------------
 def filtered_derivative(v: np.ndarray, period_s: float, td_s: float) -> np.ndarray:
-    """D(z) = (z - 1) / ((T + Td) z - Td) (control-law.md), started at rest."""
+    """D(z) = (z - 1) / ((T + Td) z - Td) (docs/control-laws.md "Filtered derivative"), started at rest."""
     from scipy.signal import lfilter
     dv = np.diff(v, prepend=v[0])
     return lfilter([1.0], [period_s + td_s, -td_s], dv)
@@ -492,12 +497,9 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
 
 # -- report ----------------------------------------------------------------------------
 def find_paper_toml() -> Path | None:
-    """../shared/design/paper-results.toml from the repository root, then from the cwd."""
-    for base in (Path(__file__).resolve().parents[1], Path.cwd()):
-        p = (base / PAPER_REL).resolve()
-        if p.is_file():
-            return p
-    return None
+    """The paper's published values, package data of `controller` (controller/data/)."""
+    p = Path(str(files("controller") / "data" / PAPER_TOML))
+    return p if p.is_file() else None
 
 
 def _ctrl_key(run: dict) -> str:
@@ -518,9 +520,9 @@ def scan_faults(out: Path, runs: list[dict]) -> dict[str, str]:
             continue
         with np.load(p) as z:
             flags = z["flags"]
-            bad = np.flatnonzero(flags & 2)
+            bad = np.flatnonzero(flags & FLAG_FAULT)
             if bad.size:
-                code = int(flags[bad[0]]) >> 8 & 0xFF
+                code = int(flags[bad[0]]) >> FLAG_CODE_SHIFT & 0xFF
                 found[r["run_id"]] = f"fault {FAULT_NAMES.get(code, code)} from t = {fmt(float(z['t'][bad[0]]))} s"
     return found
 
@@ -577,10 +579,10 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
 
 
 def _shown_path(path) -> str:
-    """The project's shared/ folder beside the checkout as ../shared/...; others as given."""
-    root = Path(__file__).resolve().parents[1]
+    """Package files relative to the install (controller/data/...); others as given."""
+    root = Path(str(files("controller"))).parent
     p = Path(path).resolve()
-    if p.is_relative_to(root.parent / "shared"):
+    if p.is_relative_to(root):
         return os.path.relpath(p, root)
     return str(path)
 
@@ -635,7 +637,7 @@ def write_report(out_dir: Path | str, paper_toml: Path | str | None = None) -> P
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", help="experiment output directory (with results.json and traces/)")
-    p.add_argument("--paper", default=None, help="paper-results.toml (default: ../shared/design/ from the repo)")
+    p.add_argument("--paper", default=None, help="paper-results.toml (default: the bundled controller/data/paper-results.toml)")
 
 
 def run(args: argparse.Namespace) -> int:
