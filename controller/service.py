@@ -30,7 +30,7 @@ from controller import protocol as P
 from controller.channel import K_HB, K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
 from controller.loop import ControlLoop
-from controller.recorder import FLAG_OVERRUN, Recorder
+from controller.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
 from controller.rt import RtClock, VirtualClock, schedule, setup_realtime, undo_realtime
 from controller.supervisor import Supervisor
 from controller.trajectory import Buffered, Hold, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
@@ -619,7 +619,7 @@ class Service:
         sup = self.supervisor
         stall_detail = sup.fault_detail
         if sup.reclassify_stall(self.axis.lost_code, f"{self.axis.lost_detail} ({stall_detail})"):
-            flags_arr[j] = (int(flags_arr[j]) & ~0xFF00) | (sup.fault_code << 8)   # this tick's record too
+            flags_arr[j] = (int(flags_arr[j]) & ~FLAG_CODE_MASK) | (sup.fault_code << FLAG_CODE_SHIFT)   # this tick's record too
             self.log.warning("stall_was_lost_transport", fault=FAULT_NAMES.get(sup.fault_code, "?"),
                              detail=sup.fault_detail)
 
