@@ -172,7 +172,6 @@ def load_allow_list(path: str | Path) -> dict[bytes, Principal]:
     if extra:
         raise ConfigError(f"{path}: unknown table [{extra[0]}]; the allow-list has only [clients.NAME] tables")
     out: dict[bytes, Principal] = {}
-    names: set[str] = set()
     for name, entry in (data.get("clients") or {}).items():
         where = f"{path} [clients.{name}]"
         if not isinstance(entry, dict):
@@ -195,7 +194,6 @@ def load_allow_list(path: str | Path) -> dict[bytes, Principal]:
             continue
         if key in out:
             raise ConfigError(f"{where}: the same public key as [clients.{out[key].name}]")
-        names.add(name)
         out[key] = Principal(name, role, key)
     return out
 

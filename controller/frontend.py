@@ -187,7 +187,7 @@ class FrontEnd:
             self._reply(env, P.error_reply(None, P.BUSY, why))
             return
         self.control.touch(who, now_s)                  # any request of the holder renews its lease
-        rid, cmd = None, "?"
+        rid = None
         try:
             rid, req = P.validate_raw(raw, self.z.max_request_bytes, self.ranges, self.status.get("state", "?"),
                                       gate=lambda c: self._gate(who, c))
@@ -195,7 +195,7 @@ class FrontEnd:
             rid = getattr(exc, "rid", None)
             self.counters["locked" if exc.code == P.LOCKED else "forbidden" if exc.code == P.FORBIDDEN
                           else "refused"] += 1
-            self._audit(who, A.Auth.address(last), _cmd_of(raw), rid, exc.code, exc.message)
+            self._audit(who, A.Auth.address(last), getattr(exc, "cmd", "?"), rid, exc.code, exc.message)
             self._reply(env, P.error_reply(rid, exc.code, exc.message))
             return
         except Exception as exc:  # noqa: BLE001 - a bug in validation: report it, keep serving
@@ -270,13 +270,14 @@ class FrontEnd:
         if cmd == "status":
             return P.ok_reply(rid, self.status_reply(who, now_s))
         if cmd == "acquire":
+            fresh = not self.control.holds(who)
             why = self.control.acquire(who, address, now_s)
             if why:
                 self.counters["locked"] += 1
                 self._audit(who, address, cmd, rid, P.LOCKED, why)
                 return P.error_reply(rid, P.LOCKED, why)
             self._audit(who, address, cmd, rid, "ok", "")
-            if self.control.since_s == now_s:
+            if fresh:
                 self.publish_event({"kind": "control", "event": "acquired", "holder": who.name, "t": now_s})
             return P.ok_reply(rid, {"holder": who.name, "lease_s": self.control.lease_s,
                                     "enforced": self.enforce_control})
@@ -492,16 +493,6 @@ def _bind(sock: zmq.Socket, endpoint: str, timeout_s: float = 2.0) -> None:
             if exc.errno != zmq.EADDRINUSE or time.monotonic() > end:
                 raise
             time.sleep(0.02)
-
-
-def _cmd_of(raw: bytes) -> str:
-    """The command name of a refused request, for the audit line (never its arguments)."""
-    try:
-        obj = P.unpack(raw)
-    except Exception:  # noqa: BLE001
-        return "?"
-    cmd = obj.get("cmd") if isinstance(obj, dict) else None
-    return cmd[:32] if isinstance(cmd, str) else "?"
 
 
 # -- process entry ----------------------------------------------------------------------------------

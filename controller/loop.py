@@ -116,9 +116,7 @@ class ControlLoop:
             try:
                 x = axis.read()
             except OSError as exc:               # the transport is gone (broken pipe, closed port)
-                sup.trip(FAULT_SENSOR, _device_detail("interferometer", exc))
-                axis.note_lost(FAULT_SENSOR, sup.fault_detail if sup.fault_code == FAULT_SENSOR
-                               else _device_detail("interferometer", exc))
+                _lost(sup, axis, FAULT_SENSOR, "interferometer", exc)
                 x = self.x_m
             self.read_ns = now_ns() - t_read
             if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
@@ -140,9 +138,7 @@ class ControlLoop:
             try:
                 axis.write(i)
             except OSError as exc:
-                sup.trip(FAULT_ACTUATOR, _device_detail("amplifier", exc))
-                axis.note_lost(FAULT_ACTUATOR, sup.fault_detail if sup.fault_code == FAULT_ACTUATOR
-                               else _device_detail("amplifier", exc))
+                _lost(sup, axis, FAULT_ACTUATOR, "amplifier", exc)
                 i = 0.0
             if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
                 # the actuator reported a fault in this write (EMCY, fault statusword,
@@ -175,8 +171,12 @@ _X_MAX_M = 1.0
 _D_NONFINITE = "non-finite or absurd position reading"
 
 
-def _device_detail(device: str, exc: OSError) -> str:
-    return f"{device} transport lost: {type(exc).__name__}: {exc}"
+def _lost(sup: Supervisor, axis: Axis, code: int, device: str, exc: OSError) -> None:
+    """A device transport is gone: that device's fault, and the axis notes the loss
+    (the service names a stall that came from it by it). Not the hot path: once."""
+    detail = f"{device} transport lost: {type(exc).__name__}: {exc}"
+    sup.trip(code, detail)
+    axis.note_lost(code, sup.fault_detail if sup.fault_code == code else detail)
 
 
 def run_virtual(loop: ControlLoop, n_ticks: int, start_tick: int = 0) -> None:

@@ -212,7 +212,8 @@ def need_active(cmd: str, state: str) -> None:
 
 def validate_raw(raw: bytes, max_bytes: int, r: Ranges, state: str,
                  gate: Callable[[str], None] | None = None) -> tuple[Any, Request]:
-    """bytes -> (id, validated Request), or ProtocolError (with `.rid`, the id to echo).
+    """bytes -> (id, validated Request), or ProtocolError (with `.rid`, the id to echo,
+    and `.cmd`, the command name for a log line: at most 32 characters, "?" if none).
     The cheap checks come before the arguments are looked at (a refused 100,000-point
     upload must not cost its validation): `gate(cmd)` (the front-end's role and control
     check, raising ProtocolError) for a known command, then the state of a trajectory."""
@@ -227,6 +228,7 @@ def validate_raw(raw: bytes, max_bytes: int, r: Ranges, state: str,
         return rid, validate(obj, r)
     except ProtocolError as exc:
         exc.rid = rid
+        exc.cmd = cmd[:32] if isinstance(cmd, str) else "?"
         raise
 
 

@@ -121,40 +121,10 @@ class HwAxis(Axis):
             acode = amp.send_cycle(f.CW_ENABLE_OPERATION, self._pending_a)
         else:
             acode = amp.send_cycle(f.CW_SHUTDOWN, 0.0)
-        if not ifm.fionread:
-            perf = time.perf_counter
-            sel = select.select
-            rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
-            can_fd = self._can_fd
-            while True:
-                # wait for whichever is still pending, up to the later of their deadlines
-                now = perf()
-                wait = -1.0
-                if not ifm.done:
-                    wait = ifm.deadline - now
-                if not amp.tpdo_done:
-                    w = amp.deadline - now
-                    if w > wait:
-                        wait = w
-                    if can_fd < 0:
-                        amp.poll()
-                        if wait > _VIRTUAL_POLL_S:
-                            wait = _VIRTUAL_POLL_S
-                if wait <= 0.0:
-                    break
-                if ifm.done:
-                    r, _, _ = sel(rl_can, none, none, wait)
-                elif amp.tpdo_done:
-                    r, _, _ = sel(rl_ifm, none, none, wait)
-                else:
-                    r, _, _ = sel(rl, none, none, wait)
-                for fd in r:
-                    if fd == can_fd:
-                        amp.poll()
-                    else:
-                        ifm.receive()
-        else:
+        if ifm.fionread:
             self._wait_fionread(ifm, amp)
+        else:
+            self._wait_select(ifm, amp)
         icode = ifm.finish()
         if acode == FAULT_NONE:
             acode = amp.finish()
@@ -169,32 +139,59 @@ class HwAxis(Axis):
             amp.disable()
         return ifm.position_m
 
+    def _wait_left_s(self, ifm: Interferometer, amp: Amplifier) -> float:
+        """How long read() may still wait: up to the later deadline of whichever is still
+        pending (<= 0: done). A virtual CAN bus (no fd) is polled here, in short steps."""
+        now = time.perf_counter()
+        wait = -1.0
+        if not ifm.done:
+            wait = ifm.deadline - now
+        if not amp.tpdo_done:
+            w = amp.deadline - now
+            if w > wait:
+                wait = w
+            if self._can_fd < 0:
+                amp.poll()
+                if wait > _VIRTUAL_POLL_S:
+                    wait = _VIRTUAL_POLL_S
+        return wait
+
+    def _wait_select(self, ifm: Interferometer, amp: Amplifier) -> None:
+        """read()'s wait with tty_wait = "select": one select() on the tty and the CAN socket."""
+        sel = select.select
+        left = self._wait_left_s
+        rl, rl_ifm, rl_can, none = self._rl, self._rl_ifm, self._rl_can, self._none
+        can_fd = self._can_fd
+        while True:
+            wait = left(ifm, amp)
+            if wait <= 0.0:
+                break
+            if ifm.done:
+                r, _, _ = sel(rl_can, none, none, wait)
+            elif amp.tpdo_done:
+                r, _, _ = sel(rl_ifm, none, none, wait)
+            else:
+                r, _, _ = sel(rl, none, none, wait)
+            for fd in r:
+                if fd == can_fd:
+                    amp.poll()
+                else:
+                    ifm.receive()
+
     def _wait_fionread(self, ifm: Interferometer, amp: Amplifier) -> None:
         """read()'s wait with tty_wait = "fionread": the tty asked with FIONREAD every
         POLL_S, never select()ed (Interferometer.POLL_S says why), the CAN socket
         select()ed in between."""
-        perf = time.perf_counter
         sel = select.select
         sleep = time.sleep
+        left = self._wait_left_s
         rl_can, none = self._rl_can, self._none
         can_fd = self._can_fd
         ifm_step = ifm.POLL_S
         while True:
-            # wait for whichever is still pending, up to the later of their deadlines
             if not ifm.done:
                 ifm.poll()
-            now = perf()
-            wait = -1.0
-            if not ifm.done:
-                wait = ifm.deadline - now
-            if not amp.tpdo_done:
-                w = amp.deadline - now
-                if w > wait:
-                    wait = w
-                if can_fd < 0:
-                    amp.poll()
-                    if wait > _VIRTUAL_POLL_S:
-                        wait = _VIRTUAL_POLL_S
+            wait = left(ifm, amp)
             if wait <= 0.0:
                 break
             if not ifm.done and wait > ifm_step:

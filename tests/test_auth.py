@@ -52,19 +52,10 @@ def test_which_endpoints_are_local(ep, local):
     assert A.is_local_endpoint(ep) is local
 
 
-def _config_text(zmq_extra: str = "", auth: str = "") -> str:
-    text = (ROOT / "config" / "sim.toml").read_text()
-    text = text.replace("[zmq]\n", "[zmq]\n" + zmq_extra, 1)
-    for key in ("design", "controllers"):
-        text = re.sub(rf'^{key} = "(.*?)"', lambda m, k=key: f'{k} = "{ROOT / "config" / m.group(1)}"', text,
-                      count=1, flags=re.M)
-    return text + ("\n[auth]\n" + auth if auth else "")
-
-
 def test_a_non_loopback_bind_without_keys_is_refused_saying_what_to_add(tmp_path):
+    ok = sim_config(tmp_path)                           # the tests' copy of config/sim.toml
     cfg = tmp_path / "c.toml"
-    text = _config_text().replace('command = "tcp://127.0.0.1:5555"', 'command = "tcp://0.0.0.0:5555"')
-    cfg.write_text(text)
+    cfg.write_text(ok.read_text().replace('command = "tcp://127.0.0.1:5555"', 'command = "tcp://0.0.0.0:5555"'))
     with pytest.raises(ConfigError) as e:
         deploy_config.load(cfg)
     msg = str(e.value)
@@ -75,8 +66,6 @@ def test_a_non_loopback_bind_without_keys_is_refused_saying_what_to_add(tmp_path
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "server_key" in r.stderr
     # and an override of a loopback config on the command line is refused too
-    ok = tmp_path / "ok.toml"
-    ok.write_text(_config_text())
     r = subprocess.run([sys.executable, "-m", "tools.cli", "serve", "--config", str(ok), "--command",
                         "tcp://0.0.0.0:0", "--telemetry", "tcp://127.0.0.1:*", "--seconds", "5"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)

@@ -10,19 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-NCTF = [sys.executable, "-m", "tools.cli"]
+from tools.bench_stress import Stack        # `nctf serve` in a temporary directory
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,51 +29,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="", help="write the figures here too")
 
 
-def _config(tmp: Path, keyed: bool) -> Path:
-    text = (ROOT / "config" / "sim.toml").read_text()
-    for key in ("design", "controllers"):
-        text = re.sub(rf'^{key} = "(.*?)"', lambda m, k=key: f'{k} = "{ROOT / "config" / m.group(1)}"', text,
-                      count=1, flags=re.M)
-    # the rate limit is not what is measured here
-    text = text.replace("[zmq]\n", "[zmq]\nclient_rate_hz = 1e6\nclient_burst = 100000\n", 1)
-    if keyed:
-        text = text.replace("[log]\n", f'[auth]\nserver_key = "{tmp / "server.key_secret"}"\n'
-                                       f'clients = "{tmp / "clients.toml"}"\nlease_s = 60.0\n\n[log]\n', 1)
-    cfg = tmp / ("curve.toml" if keyed else "plain.toml")
-    cfg.write_text(text)
-    return cfg
-
-
-class _Service:
-    def __init__(self, cfg: Path, log: Path) -> None:
-        self.log = log
-        self.proc = subprocess.Popen(NCTF + ["serve", "--config", str(cfg), "--command", "tcp://127.0.0.1:*",
-                                             "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(log)],
-                                     cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            ev = self._find("listening")
-            if ev:
-                self.command, self.telemetry = ev["command"], ev["telemetry"]
-                return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"serve exited: {self.proc.stderr.read().decode()[-2000:]}")
-            time.sleep(0.05)
-        raise RuntimeError("serve did not start")
-
-    def _find(self, name: str) -> dict[str, Any] | None:
-        if not self.log.exists():
-            return None
-        for ln in reversed(self.log.read_text().splitlines()):
-            if f'"{name}"' in ln:
-                ev = json.loads(ln)
-                if ev.get("event") == name:
-                    return ev
-        return None
-
-    def stop(self) -> int:
-        self.proc.terminate()
-        return self.proc.wait(30)
+def _edit(tmp: Path, keyed: bool) -> Callable[[str], str]:
+    def edit(text: str) -> str:
+        # the rate limit is not what is measured here
+        text = text.replace("[zmq]\n", "[zmq]\nclient_rate_hz = 1e6\nclient_burst = 100000\n", 1)
+        if keyed:
+            text = text.replace("[log]\n", f'[auth]\nserver_key = "{tmp / "server.key_secret"}"\n'
+                                           f'clients = "{tmp / "clients.toml"}"\nlease_s = 60.0\n\n[log]\n', 1)
+        return text
+    return edit
 
 
 def _round_trips_us(client: Any, cmd: str, n: int) -> np.ndarray:
@@ -95,7 +56,9 @@ def measure(tmp: Path, keyed: bool, n: int, seconds: float) -> dict[str, Any]:
     if keyed:
         pub, sec = load_secret(tmp / "bench.key_secret")
         keys = CurveKeys(pub, sec, load_public(tmp / "server.key"))
-    svc = _Service(_config(tmp, keyed), tmp / f"serve-{'curve' if keyed else 'plain'}-{time.monotonic_ns()}.log")
+    run_dir = tmp / f"{'curve' if keyed else 'plain'}-{time.monotonic_ns()}"
+    run_dir.mkdir()
+    svc = Stack("sim", run_dir, edit=_edit(tmp, keyed))
     try:
         with Client(svc.command, svc.telemetry, timeout_s=10, keys=keys) as c:
             c.acquire()

@@ -27,7 +27,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import msgpack
 import numpy as np
@@ -63,7 +63,9 @@ def _sub(pattern: str, repl: Any, text: str) -> str:
 class Stack:
     """`nctf serve` (and for `emulated`, `nctf emulate`) in a temporary directory."""
 
-    def __init__(self, backend: str, tmp: Path, pin: bool = False, tty_wait: str = "") -> None:
+    def __init__(self, backend: str, tmp: Path, pin: bool = False, tty_wait: str = "",
+                 edit: Callable[[str], str] | None = None) -> None:
+        """`edit`: applied to the config text before the service starts (tools/bench_auth.py)."""
         self.pin = pin
         self.tty_wait = tty_wait
         self.emu = None
@@ -71,6 +73,8 @@ class Stack:
         self.tmp = tmp
         self.log = tmp / f"serve-{backend}.log"
         cfg = self._emulated_config() if backend == "emulated" else self._sim_config()
+        if edit is not None:
+            cfg.write_text(edit(cfg.read_text()))
         if pin:
             text = _sub(r"^cpu = -?\d+", f"cpu = {CORE_CPU}", cfg.read_text())
             cfg.write_text(_sub(r"^(overrun_fault_count = )", rf"frontend_cpu = {min(OTHER_CPUS)}\n\1", text))
