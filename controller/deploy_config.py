@@ -20,7 +20,7 @@ from hal.config import rng
 from hal.errors import ConfigError
 from sim_backend.params import StageParams
 
-from controller.supervisor import Limits
+from controller.loop.supervisor import Limits
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class LoopSection:
     seed: int = field(default=0, metadata=rng(0, 2**31 - 1, "sim backend noise seed"))
     #: controller switch while active needs the reference at rest and |e| below this
     switch_error_m: float = field(default=1e-6, metadata=rng(0.0, 1e-3))
-    #: feedforward from the reference (controller.feedforward, beyond the paper) at start-up;
+    #: feedforward from the reference (controller.laws.feedforward, beyond the paper) at start-up;
     #: needs a [feedforward] table in the design file. Switchable by the `controller` command.
     feedforward: bool = False
 
@@ -78,7 +78,7 @@ class CommandLimits:
     trajectory_points_max: int = field(default=100_000, metadata=rng(2, 10**7))
     trajectory_dt_max_s: float = field(default=1.0, metadata=rng(1e-6, 3600.0))
     #: move / sine / trajectory: the current their acceleration, viscous and friction force
-    #: need (identified K and friction, controller.feasibility) must stay below this share of
+    #: need (identified K and friction, controller.loop.feasibility) must stay below this share of
     #: [limits] current_clamp_a; the rest is left to the feedback
     current_fraction: float = field(default=0.8, metadata=rng(0.01, 1.0, "share of the current clamp for the reference"))
     #: `stop` (and the loss of the controlling client): decelerate at least this hard; more
@@ -109,7 +109,7 @@ class ZmqSection:
 
 @dataclass(frozen=True)
 class AuthSection:
-    """Who may connect (controller.auth, docs/deploy.md "Network access")."""
+    """Who may connect (controller.service.auth, docs/deploy.md "Network access")."""
     #: the service's CURVE certificate, NAME.key_secret (mode 0600); "" = no keys: loopback only
     server_key: str = ""
     #: allow-list TOML: [clients.NAME] role = "operator" | "observer", public_key = "NAME.key"
@@ -179,7 +179,7 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
     if au.server_key:
         out = _replace(out, auth=_replace(au, server_key=str(out.resolve(au.server_key)),
                                           clients=str(out.resolve(au.clients))))
-    from controller.auth import check_endpoints
+    from controller.service.auth import check_endpoints
     check_endpoints({"command": out.zmq.command, "telemetry": out.zmq.telemetry}, bool(au.server_key), where)
     if "hw" in data and out.loop.hw_file:
         raise ConfigError(f"{where}: give the [hw] table inline or [loop] hw_file, not both")

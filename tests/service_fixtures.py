@@ -8,10 +8,12 @@ import json
 import tomllib
 from pathlib import Path
 
-from controller import deploy_config, logs
-from controller import protocol as P
-from controller.rt import VirtualClock
-from controller.service import Service
+from controller import deploy_config
+
+from controller.service import logs
+from controller.service import protocol as P
+from controller.rt.clock import VirtualClock
+from controller.service.core import Service
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "config" / "sim.toml"

@@ -1,4 +1,4 @@
-"""Linear analysis (controller.analysis): the ZOH plant, eq. 3's loops for the paper
+"""Linear analysis (controller.study.analysis): the ZOH plant, eq. 3's loops for the paper
 design, the stability chart, Fig. 4c, the PDDO loop with the DOB, and a check that
 the analysed loops are the loops the laws implement."""
 
@@ -10,7 +10,7 @@ import control
 import numpy as np
 import pytest
 
-from controller import analysis as an
+from controller.study import analysis as an
 from controller.laws.nctf import NctfLaw
 from controller.laws.pddo import PddoLaw, load_pddo_all
 from controller.laws.registry import paper_design

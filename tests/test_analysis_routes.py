@@ -1,4 +1,4 @@
-"""Closed-loop poles of controller.analysis checked by routes independent of its
+"""Closed-loop poles of controller.study.analysis checked by routes independent of its
 polynomial algebra (eq. 3 with the one-period computation delay):
 1. a state-space matrix of the discretised loop written by hand from the laws'
    difference equations (exact ZOH plant by expm), eig(A) vs LoopAnalysis.poles;
@@ -16,8 +16,8 @@ import pytest
 import scipy.linalg
 from scipy.optimize import linear_sum_assignment
 
-from controller import analysis as an
-from controller.design_data import NctfDesign, load_design
+from controller.study import analysis as an
+from controller.laws.design_data import NctfDesign, load_design
 from controller.laws.filters import tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.nctf import NctfLaw
 from controller.laws.pddo import PddoParams, load_pddo_all

@@ -24,11 +24,11 @@ import pytest
 import zmq
 import zmq.auth
 
-from controller import auth as A
+from controller.service import auth as A
 from controller import deploy_config
-from controller import protocol as P
-from controller.client import Client, CurveKeys, Message, ServiceError, ServiceTimeout, concat
-from controller.trajectory import Move, Pva, Sine, Stop, stop_deceleration
+from controller.service import protocol as P
+from controller.service.client import Client, CurveKeys, Message, ServiceError, ServiceTimeout, concat
+from controller.loop.trajectory import Move, Pva, Sine, Stop, stop_deceleration
 from hal.errors import ConfigError
 
 try:
@@ -322,7 +322,7 @@ def test_roles_control_audit_and_estop(tmp_path):
 
 CONTROLLER_SCRIPT = """
 import sys, time
-from controller.client import Client
+from controller.service.client import Client
 cmd, tlm, key, server = sys.argv[1:5]
 with Client(cmd, tlm, timeout_s=10, key=key, server_key=server) as c, c.control():
     c.enable()

@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller.design_data import load_design
-from controller.experiments import RunSpec, run_closed_loop, run_metrics
+from controller.laws.design_data import load_design
+from controller.study.experiments import RunSpec, run_closed_loop, run_metrics
 from controller.laws.pddo import load_pddo_all
 from sim_backend.params import StageParams
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.recorder import FLAG_FAULT
-from controller.rt import VirtualClock
+from controller.loop.recorder import FLAG_FAULT
+from controller.rt.clock import VirtualClock
 from hal.interfaces import ACTIVE
 
 try:

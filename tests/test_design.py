@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from controller import design_procedure as dp
-from controller.design_data import load_design
+from controller.design import procedure as dp
+from controller.laws.design_data import load_design
 from hal.errors import DesignError
 from sim_backend.params import StageParams
 from tools import design as design_tool
@@ -111,7 +111,7 @@ def test_committed_design_is_reproducible(designed):
 
 
 def test_design_file_round_trips_any_source_string(tmp_path):
-    from controller.design_data import save_design
+    from controller.laws.design_data import save_design
     import dataclasses
     d = dataclasses.replace(load_design("config/design/sim-default.toml"),
                             source="nctf design --figure '' --out 'a b/c.toml' \\ \"q\" \u00b5m")

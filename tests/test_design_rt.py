@@ -1,5 +1,5 @@
 """`nctf design --config`: step I of section 3.2 (the open-loop pulse) on a deployment's
-backend under the real-time clock (controller.open_loop_rt), then design_from_record.
+backend under the real-time clock (controller.design.open_loop), then design_from_record.
 
 - sim backend through a deployment config, real clock: K = Kf/M and the NCT of the
   virtual-clock design (the sim plant advances one period per tick; only timing differs);
@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import design_procedure as dp
-from controller.design_data import load_design
-from controller.open_loop_rt import ExperimentAborted, experiment_limits, run_open_loop_rt
-from controller.rt import VirtualClock
-from controller.supervisor import Limits
+from controller.design import procedure as dp
+from controller.laws.design_data import load_design
+from controller.design.open_loop import ExperimentAborted, experiment_limits, run_open_loop_rt
+from controller.rt.clock import VirtualClock
+from controller.loop.supervisor import Limits
 from drivers import cia402_framing as f
 from hal.errors import FAULT_BEAM, DesignError
 from sim_backend.axis import SimAxis

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from controller.experiments import INPUTS, RunSpec, run_metrics
+from controller.study.experiments import INPUTS, RunSpec, run_metrics
 from tools import experiment
 
 SMALL = """

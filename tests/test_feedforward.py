@@ -11,14 +11,14 @@ import math
 import numpy as np
 import pytest
 
-from controller import design_procedure as dp
-from controller.design_data import load_design
-from controller.experiments import Input, simulate
-from controller.feasibility import Feasibility
-from controller.feedforward import Feedforward, FeedforwardDesign, load_feedforward
+from controller.design import procedure as dp
+from controller.laws.design_data import load_design
+from controller.study.experiments import Input, simulate
+from controller.loop.feasibility import Feasibility
+from controller.laws.feedforward import Feedforward, FeedforwardDesign, load_feedforward
 from controller.laws.pddo import load_pddo_all
-from controller.metrics import sine_metrics, step_metrics
-from controller.trajectory import Buffered, Move, Pva, Reference, Sine
+from controller.study.metrics import sine_metrics, step_metrics
+from controller.loop.trajectory import Buffered, Move, Pva, Reference, Sine
 from sim_backend.params import StageParams
 
 try:
@@ -183,7 +183,7 @@ def test_targets_of_issue_14_at_the_default_condition(plant, law):
         assert tr["i_ff"][k] == pytest.approx(want, rel=0.05)
     if law == "ar-cm":
         for inp, (pmax, prms) in (("sine_1mm_0p5hz", (1.26e-6, 0.225e-6)), ("sine_50um_1hz", (1.13e-6, 0.341e-6))):
-            from controller.experiments import INPUTS
+            from controller.study.experiments import INPUTS
             tr = simulate("ar-cm+ff", st, design, pddo, INPUTS[inp], seed=1000, feedforward=ffd)
             m = sine_metrics(tr["t"], tr["xr"], tr["x"], INPUTS[inp].frequency_hz, 0.0)
             assert m["max_err_m"] <= pmax and m["e_rms_m"] <= prms

@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from controller import protocol as P
+from controller.service import protocol as P
 
 try:
     from tests.service_fixtures import Harness

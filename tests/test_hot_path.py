@@ -9,13 +9,13 @@ import gc
 import sys
 import tracemalloc
 
-from controller.design_data import load_design
+from controller.laws.design_data import load_design
 from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import make_law
-from controller.loop import ControlLoop
-from controller.recorder import Recorder
-from controller.supervisor import Limits, Supervisor
-from controller.trajectory import Reference, Sine
+from controller.loop.tick import ControlLoop
+from controller.loop.recorder import Recorder
+from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.trajectory import Reference, Sine
 from hal.registry import make_axis
 from sim_backend.params import StageParams
 

@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from controller.design_data import NctfDesign
+from controller.laws.design_data import NctfDesign
 from controller.laws.curves import OddCurve
 from controller.laws.filters import FilteredDerivative, tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.nctf import NctfLaw

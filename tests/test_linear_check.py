@@ -1,4 +1,4 @@
-"""controller/linear_check.py: the ring-down measurement recovers a known damped or
+"""controller/study/linear_check.py: the ring-down measurement recovers a known damped or
 growing oscillation, and the frictionless stage is the linear plant of eq. 3."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from controller import analysis as an
-from controller import linear_check as lc
-from controller.design_data import load_design
+from controller.study import analysis as an
+from controller.study import linear_check as lc
+from controller.laws.design_data import load_design
 from controller.laws.pddo import load_pddo_all
 from sim_backend.params import StageParams
 from sim_backend.plant import FrictionStage

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from controller.laws.base import Law
-from controller.loop import ControlLoop, run_virtual
-from controller.recorder import FLAG_ACTIVE, FLAG_FAULT, Recorder
-from controller.supervisor import Limits, Supervisor
-from controller.trajectory import Reference, Step
+from controller.loop.tick import ControlLoop, run_virtual
+from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT, Recorder
+from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.trajectory import Reference, Step
 from hal.errors import FAULT_ACTUATOR, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis
 

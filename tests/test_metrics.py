@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.metrics import sine_metrics, step_metrics
+from controller.study.metrics import sine_metrics, step_metrics
 
 T = 400e-6
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from controller import protocol as P
+from controller.service import protocol as P
 
 R = P.Ranges()
 

@@ -1,4 +1,4 @@
-"""The real-time clock pieces (controller.rt): absolute deadlines without drift, sleep
+"""The real-time clock pieces (controller.rt.clock, controller.rt.setup): absolute deadlines without drift, sleep
 then spin, the overrun skip policy, the virtual clock, and the best-effort set-up
 reporting every step. Nothing here measures real time."""
 
@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import gc
 
-from controller.rt import RtClock, VirtualClock, schedule, setup_realtime
+from controller.rt.clock import RtClock, VirtualClock, schedule
+from controller.rt.setup import setup_realtime
 
 T = 400_000  # ns
 

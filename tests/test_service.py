@@ -11,8 +11,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from controller import protocol as P
-from controller.recorder import FLAG_ACTIVE, FLAG_FAULT
+from controller.service import protocol as P
+from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT
 from hal.errors import FAULT_INTERNAL
 from hal.interfaces import ACTIVE, FAULT
 
@@ -88,7 +88,7 @@ def test_sine_offset_default_is_the_present_reference_and_is_range_checked():
 
 def test_internal_error_is_reported_and_changes_nothing(monkeypatch):
     a, b = active_pair()
-    import controller.service as S
+    import controller.service.core as S
 
     def broken(*args, **kw):
         raise ZeroDivisionError("bug")

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zmq
 
-from controller.recorder import FLAG_ACTIVE, FLAG_OVERRUN
+from controller.loop.recorder import FLAG_ACTIVE, FLAG_OVERRUN
 
 ROOT = Path(__file__).resolve().parents[1]
 NCTF = [sys.executable, "-m", "tools.cli"]
@@ -189,7 +189,7 @@ def test_normal_end_leaves_it_disabled(tmp_path):
 
 
 def test_client_cli_record_plot_and_bad_input_over_the_wire(tmp_path):
-    from controller.client import Client, ServiceError
+    from controller.service.client import Client, ServiceError
     srv = Server(tmp_path)
     try:
         with Client(srv.command, srv.telemetry, timeout_s=10) as c:

@@ -8,10 +8,14 @@ import re
 import typing
 from pathlib import Path
 
-from controller import analysis, deploy_config, protocol
+from controller.study import analysis
+
+from controller import deploy_config
+
+from controller.service import protocol
 from controller.laws import registry
 from controller.laws.base import LAW_NAMES
-from controller.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
+from controller.loop.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
 from sim_backend.params import CONDITIONS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +62,8 @@ def test_conditions_one_list() -> None:
 
 
 def test_stopping_distance_one_definition() -> None:
-    from controller import design_data, design_procedure
+    from controller.laws import design_data
+    from controller.design import procedure as design_procedure
     assert registry._stopping_distance_m is design_data.stopping_distance_m
     assert design_procedure.stopping_distance_m is design_data.stopping_distance_m
 

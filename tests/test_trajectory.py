@@ -6,11 +6,11 @@ import math
 
 import pytest
 
-from controller.design_data import load_design
+from controller.laws.design_data import load_design
 from controller.laws.filters import FilteredDerivative
 from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import make_law
-from controller.trajectory import Buffered, Move, Reference, Sine, Step
+from controller.loop.trajectory import Buffered, Move, Reference, Sine, Step
 
 T = 400e-6
 

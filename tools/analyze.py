@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _design(path: Path | None):
-    from controller.design_data import load_design
+    from controller.laws.design_data import load_design
     from controller.laws.registry import paper_design
     if path is not None:
         return load_design(resolve_config(path)), str(path)
@@ -64,7 +64,7 @@ def label(law: str, n: int | None) -> str:
 
 
 def make_loop(design, pddo: dict, law: str, n: int | None, condition: str):
-    from controller import analysis as an
+    from controller.study import analysis as an
     plant = an.CONDITION_PLANTS[condition]
     if law.startswith("pddo"):
         return an.pddo_loop(pddo[law], plant, name=law)
@@ -77,7 +77,7 @@ def _num(v: float) -> float | None:
 
 
 def design_summary(design, source: str) -> dict:
-    from controller.analysis import PERIOD_S
+    from controller.study.analysis import PERIOD_S
     return {"source": source, "beta_1_per_s": design.beta_1_per_s, "delta_1_per_s": design.delta_1_per_s,
             "td_s": design.td_s, "n": design.n, "lambda_s": design.lambda_s, "zeta": design.zeta,
             "wn_rad_per_s": design.wn_rad_per_s, "wn_t": design.wn_rad_per_s * PERIOD_S,
@@ -88,8 +88,8 @@ def design_summary(design, source: str) -> dict:
 # -- poles -----------------------------------------------------------------------------------------
 def pole_data(design, pddo: dict) -> list[dict]:
     """One entry per (law, n, condition): poles, dominant pair, bandwidth, margins."""
-    from controller import analysis as an
-    from controller import linear_check as lc
+    from controller.study import analysis as an
+    from controller.study import linear_check as lc
     rows = []
     for condition in CONDITIONS:
         plant = an.CONDITION_PLANTS[condition]
@@ -167,7 +167,7 @@ def stability_data(design, beta_t: float, grid: int) -> dict:
     largest wn T at the design zeta (also for beta T x0.5 and x2)."""
     import numpy as np
 
-    from controller import analysis as an
+    from controller.study import analysis as an
     zetas = np.linspace(0.02, 2.0, grid)
     wn_ts = np.linspace(0.0005, 0.1, grid)
     zeta0, wnt0 = design.zeta, design.wn_rad_per_s * an.PERIOD_S
@@ -217,7 +217,7 @@ def disturbance_data(design) -> dict:
     paper's 25 rad/s (same zeta, beta, n; Kp = 2 zeta wn/K, Ki = wn^2/K)."""
     import numpy as np
 
-    from controller import analysis as an
+    from controller.study import analysis as an
     ratio = np.logspace(-1, 1, 400)
     out = {"ratio": ratio.tolist(), "cases": {}}
     for wn in (design.wn_rad_per_s, PAPER_FIG4C_WN_RAD_PER_S):
@@ -242,7 +242,7 @@ def phase_plane_data(design, pddo: dict) -> dict:
     noise), e' by the law's D(z); also with friction off."""
     import numpy as np
 
-    from controller import linear_check as lc
+    from controller.study import linear_check as lc
     from sim_backend.params import StageParams
     from tools.report import filtered_derivative
     runs = {}
@@ -268,7 +268,7 @@ def agreement_data(design, pddo: dict, record_s: float = 3.0) -> tuple[list[dict
     the 1 mm traces {(label, condition, run key): (t, e)} for the figure."""
     import numpy as np
 
-    from controller import linear_check as lc
+    from controller.study import linear_check as lc
     from sim_backend.params import StageParams
     linear_range_m = float(design.nct_e_m[1])
     rows, traces = [], {}
@@ -353,7 +353,7 @@ def agreement_markdown(rows: list[dict], linear_range_m: float) -> str:
 
 # -- command ---------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    from controller.analysis import PERIOD_S
+    from controller.study.analysis import PERIOD_S
     from controller.laws.pddo import load_pddo_all
     from tools import analysis_figures as fig
 

@@ -50,8 +50,8 @@ def _round_trips_us(client: Any, cmd: str, n: int) -> np.ndarray:
 
 
 def measure(tmp: Path, keyed: bool, n: int, seconds: float) -> dict[str, Any]:
-    from controller.client import Client, CurveKeys
-    from controller.auth import load_public, load_secret
+    from controller.service.client import Client, CurveKeys
+    from controller.service.auth import load_public, load_secret
     keys = None
     if keyed:
         pub, sec = load_secret(tmp / "bench.key_secret")
@@ -93,7 +93,7 @@ def measure(tmp: Path, keyed: bool, n: int, seconds: float) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.auth import new_key_pair
+    from controller.service.auth import new_key_pair
     tmp = Path(tempfile.mkdtemp(prefix="nctf-bench-auth-"))
     new_key_pair(tmp, "server")
     pub, _ = new_key_pair(tmp, "bench")

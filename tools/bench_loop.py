@@ -1,4 +1,4 @@
-"""`nctf bench loop --seconds S`: the service loop (controller.service, sim backend =
+"""`nctf bench loop --seconds S`: the service loop (controller.service.core, sim backend =
 the in-process emulated stage, AR-CM holding a 1 mm / 2 Hz sine, telemetry published to
 a connected subscriber) against an empty loop (same RtClock, same deadlines and
 overrun policy, no work) in the same process and run, after the same real-time set-up.
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def empty_loop(clock: Any, period_ns: int, n: int) -> dict[str, np.ndarray]:
     """n deadlines with nothing to do: the clock's own lateness."""
-    from controller.rt import schedule
+    from controller.rt.clock import schedule
     late = np.zeros(n)
     wait, now_ns = clock.wait_until, clock.now_ns
     t0 = now_ns() + period_ns
@@ -54,11 +54,14 @@ def stats_us(a: np.ndarray) -> dict[str, float]:
 def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
     import zmq
 
-    from controller import deploy_config, logs
-    from controller import protocol as P
-    from controller.rt import RtClock, setup_realtime, undo_realtime
-    from controller import channel as C
-    from controller.service import Service
+    from controller import deploy_config
+
+    from controller.service import logs
+    from controller.service import protocol as P
+    from controller.rt.clock import RtClock
+    from controller.rt.setup import setup_realtime, undo_realtime
+    from controller.service import channel as C
+    from controller.service.core import Service
 
     cfg = deploy_config.load(config)
     period_s = cfg.loop.period_s

@@ -1,6 +1,6 @@
 """`nctf bench tracking`: moves and the paper's sines on the emulated stage (1 nm
 sensor noise, the committed design), each law with and without the feedforward from
-the reference (controller.feedforward, beyond the paper), in the same run: the figures
+the reference (controller.laws.feedforward, beyond the paper), in the same run: the figures
 of issue 14 (docs/benchmarks.md). Means over `--reps` noise seeds (1000 + rep, as
 `nctf experiment`). Steps are left out: for a step the reference's derivatives are 0
 and the feedforward is exactly 0 (the experiment tables show them).
@@ -22,7 +22,7 @@ import numpy as np
 
 from sim_backend.params import CONDITIONS as _STAGE_CONDITIONS
 
-from controller.experiments import INPUTS, Input
+from controller.study.experiments import INPUTS, Input
 
 #: the moves of issue 14 and the paper's two sines
 MOVES: dict[str, Input] = {
@@ -58,8 +58,8 @@ _W: dict = {}
 
 
 def _init(design_path: str) -> None:
-    from controller.design_data import load_design
-    from controller.feedforward import load_feedforward
+    from controller.laws.design_data import load_design
+    from controller.laws.feedforward import load_feedforward
     from controller.laws.pddo import load_pddo_all
     from config import resolve as resolve_config
     design_path = resolve_config(design_path)   # a path, or the bundled file of that name
@@ -67,8 +67,8 @@ def _init(design_path: str) -> None:
 
 
 def _one(job: tuple[str, str, str, int]) -> dict:
-    from controller.experiments import simulate
-    from controller.metrics import sine_metrics, step_metrics
+    from controller.study.experiments import simulate
+    from controller.study.metrics import sine_metrics, step_metrics
     from sim_backend.params import StageParams
     cond, inp_name, ctrl, rep = job
     inp = MOVES.get(inp_name) or INPUTS[inp_name]
@@ -167,8 +167,8 @@ def condition_feedforward(ffd, stage) -> object:
 
 def _cause(job: tuple[str, str, str, str]) -> dict:
     import dataclasses
-    from controller.experiments import simulate
-    from controller.metrics import step_metrics
+    from controller.study.experiments import simulate
+    from controller.study.metrics import step_metrics
     from sim_backend.params import StageParams
     cond, inp_name, law, variant = job
     inp = MOVES[inp_name]

@@ -1,5 +1,5 @@
 """`nctf client status|enable|disable|step|move|sine|hold|estop|reset|controller|ping`:
-one command to a running service (controller.client), the reply printed as JSON."""
+one command to a running service (controller.service.client), the reply printed as JSON."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def add_endpoint_arguments(parser: argparse.ArgumentParser) -> None:
 
 def make_client(args: argparse.Namespace, **kw):
     """The Client for the endpoint and key options (an error naming the missing option)."""
-    from controller.client import Client
+    from controller.service.client import Client
     if (args.key is None) != (args.server_key is None):
         raise SystemExit("nctf: give both --key (yours, .key_secret) and --server-key (the service's .key)")
     return Client(args.command_endpoint, args.telemetry_endpoint, key=args.key, server_key=args.server_key, **kw)
@@ -58,7 +58,7 @@ NEEDS_CONTROL = ("enable", "disable", "hold", "stop", "reset", "step", "move", "
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.client import ServiceError, ServiceTimeout
+    from controller.service.client import ServiceError, ServiceTimeout
     from hal.errors import NctfError
 
     try:

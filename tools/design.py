@@ -5,7 +5,7 @@ file that the controller config points to; plus the Fig. 3a drawing.
 Without --config the experiment runs on the in-process `sim` stage under the virtual
 clock. With --config (a deployment file: config/stage-pc.toml, config/emulated.toml,
 config/sim.toml) it runs on that deployment's backend, built as the service builds it,
-under the real-time clock at the deployment's period (controller.open_loop_rt)."""
+under the real-time clock at the deployment's period (controller.design.open_loop)."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.design_data import save_design
-from controller import design_procedure as dp
+from controller.laws.design_data import save_design
+from controller.design import procedure as dp
 from hal import config as cfg
 from hal.errors import DesignError, NctfError
 from hal.registry import make_axis
@@ -72,10 +72,10 @@ def _source() -> str:
 def run_design_rt(args: argparse.Namespace) -> tuple:
     """The experiment on the deployment's backend under the real-time clock."""
     from controller import deploy_config
-    from controller.open_loop_rt import (ExperimentAborted, StopRequest, experiment_limits, measure_position,
+    from controller.design.open_loop import (ExperimentAborted, StopRequest, experiment_limits, measure_position,
                                          run_open_loop_rt)
-    from controller.rt import RtClock
-    from controller.service import build_axis
+    from controller.rt.clock import RtClock
+    from controller.service.core import build_axis
 
     dep = deploy_config.load(args.config)
     backend = dep.loop.backend
@@ -214,7 +214,7 @@ def draw(design, info, path: str | Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.open_loop_rt import ExperimentAborted
+    from controller.design.open_loop import ExperimentAborted
     try:
         design, info, plan, record = run_design(args)
     except ExperimentAborted as exc:      # a fault, a signal: the amplifier is already disabled

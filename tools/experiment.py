@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.design_data import NctfDesign, load_design
-from controller.experiments import INPUTS, RunSpec, run_closed_loop, run_metrics
+from controller.laws.design_data import NctfDesign, load_design
+from controller.study.experiments import INPUTS, RunSpec, run_closed_loop, run_metrics
 from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import paper_design
 from hal import config as cfg
@@ -27,7 +27,7 @@ from sim_backend.params import CONDITIONS, StageParams
 
 DEFAULT_DESIGN = "config/design/sim-default.toml"
 #: the paper's four controllers, then two beyond the paper (feedforward from the reference,
-#: controller.feedforward); the report marks those
+#: controller.laws.feedforward); the report marks those
 PAPER_CONTROLLERS = LAW_NAMES
 FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
 CONTROLLERS = PAPER_CONTROLLERS + FF_CONTROLLERS
@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.design).exists():
         design = load_design(args.design)
         design_src = args.design
-        from controller.feedforward import load_feedforward
+        from controller.laws.feedforward import load_feedforward
         ffd = load_feedforward(args.design)
     else:
         print(f"nctf experiment: {args.design} not found; using the analytic paper design", file=sys.stderr)

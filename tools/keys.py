@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.auth import load_public, new_key_pair
+    from controller.service.auth import load_public, new_key_pair
     from hal.errors import NctfError
     try:
         public, secret = new_key_pair(args.dir, args.name)

@@ -220,7 +220,7 @@ def section_agreement(agr: list[dict], figdir: Path, an_dir: Path, linear_range_
              "Where they must agree: near the origin, inside the NCT's linear range, with friction switched off (the "
              "linearisation has no Coulomb or pre-sliding friction). The dominant pole pair z = exp((sigma +- jw) T) "
              "is compared with the decay (sigma < 0) or growth of successive half-cycles of the simulated error "
-             "after a step (`controller/linear_check.py`).", ""]
+             "after a step (`controller/study/linear_check.py`).", ""]
     text = (an_dir / "agreement.md").read_text().split("\n\n", 2)
     lines += [text[2] if len(text) > 2 else "", ""]
     if cm1 and cm2:
@@ -355,7 +355,7 @@ def section_moves(path: Path) -> list[str]:
     laws = tuple(c for c in bt.LAWS if c in res["default"][next(iter(bt.MOVES))])
     return ["## Moves and sines with feedforward (beyond the paper)", "",
             f"`{doc.get('command', 'nctf bench tracking')}` ({doc.get('reps')} noise seeds, 1 nm noise, the committed "
-            "design): each law without and with the feedforward from the reference (`controller/feedforward.py`: "
+            "design): each law without and with the feedforward from the reference (`controller/laws/feedforward.py`: "
             "eq. 1 along xr, xr', xr'' with the K and alpha of the design and the LuGre friction identified from the "
             "same open-loop record), in the same run. The paper has no moves and no feedforward; its AR-CM "
             "figures at the default condition are 1.26 / 0.225 um (1 mm / 0.5 Hz) and 1.13 / 0.341 um "
@@ -466,7 +466,7 @@ def tracking_differences(results: dict, paper: dict | None) -> list[str]:
 # -- the document ----------------------------------------------------------------------------------
 def write(out: Path, results_dir: Path, an_dir: Path, design_path: Path, paper_path: Path | None,
           command: str) -> Path:
-    from controller.design_data import load_design
+    from controller.laws.design_data import load_design
     from controller.laws.pddo import load_pddo_all
     from tools.report_html import write_html
 
@@ -503,7 +503,7 @@ def write(out: Path, results_dir: Path, an_dir: Path, design_path: Path, paper_p
             f"- linear analysis: `{_shown(an_dir)}`; design: `{_shown(design_path)}`",
             f"- paper values: `{_shown(paper_path)}`" if paper else
             "- paper values: **paper-results.toml not found: tables show ours only**",
-            "- indexes (`controller/metrics.py`): t_r 10-90 % (the paper does not define it), OS past the target, "
+            "- indexes (`controller/study/metrics.py`): t_r 10-90 % (the paper does not define it), OS past the target, "
             "t_s = time after which |e| stays below 100 nm (the record length if never), tracking max |xr - x| and "
             "e_rms over whole periods after the first",
             "", "Contents:", ""]

@@ -17,9 +17,9 @@ import numpy as np
 
 from tools.client import add_endpoint_arguments, make_client
 
-from controller.recorder import CHANNELS
+from controller.loop.recorder import CHANNELS
 
-#: channel -> unit (and meaning), written into each file: controller.recorder.CHANNELS
+#: channel -> unit (and meaning), written into each file: controller.loop.recorder.CHANNELS
 UNITS = {name: unit for name, (_, unit) in CHANNELS.items()}
 
 
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def record(client: Any, seconds: float, first_timeout_s: float = 5.0) -> tuple[dict[str, np.ndarray], int, int]:
     """Collect tlm batches for `seconds` (client.subscribe). Returns (trace, gaps, batches)."""
-    from controller.client import concat
+    from controller.service.client import concat
     batches = []
     gaps = 0
     t_end = None

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from controller.laws.base import LAW_NAMES
-from controller.recorder import FLAG_CODE_SHIFT, FLAG_FAULT
+from controller.loop.recorder import FLAG_CODE_SHIFT, FLAG_FAULT
 from sim_backend.params import CONDITIONS as STAGE_CONDITIONS
 
 CONTROLLERS = LAW_NAMES          # the paper's four (the claims are about these)
-#: beyond the paper: the same laws with the feedforward from the reference (controller.feedforward)
+#: beyond the paper: the same laws with the feedforward from the reference (controller.laws.feedforward)
 FF_CONTROLLERS = ("ar-cm+ff", "pddo-b+ff")
 ALL_CONTROLLERS = CONTROLLERS + FF_CONTROLLERS
 LABEL = {"ar-cm": "AR-CM", "cm": "CM", "pddo-a": "PDDO-A", "pddo-b": "PDDO-B",
@@ -29,7 +29,7 @@ LABEL = {"ar-cm": "AR-CM", "cm": "CM", "pddo-a": "PDDO-A", "pddo-b": "PDDO-B",
 COLOR = {"ar-cm": "C3", "cm": "C0", "pddo-a": "C2", "pddo-b": "C1", "ar-cm+ff": "C4", "pddo-b+ff": "C5"}
 #: the note every table and figure with the * controllers carries
 BEYOND = ("* beyond the paper: the law with the feedforward from the reference and the friction identified "
-          "from the design's open-loop record (controller/feedforward.py); the paper has no such controller")
+          "from the design's open-loop record (controller/laws/feedforward.py); the paper has no such controller")
 CONDITIONS = tuple(STAGE_CONDITIONS)      # section 4's conditions, sim_backend.params
 COND_LABEL = {"default": "default", "mass_x2": "mass x2", "friction_x4": "friction x4"}
 STEPS = ("step_1mm", "step_5mm")
@@ -569,7 +569,7 @@ def _header(doc: dict, paper_path: Path | None) -> list[str]:
         f"- paper values: `{_shown_path(paper_path)}`" if paper_path else
         "- paper values: **paper-results.toml not found; the tables show our numbers only**",
         "",
-        "Indexes (controller/metrics.py): t_r = 10-90 % rise time (the paper does not define it); OS = overshoot past "
+        "Indexes (controller/study/metrics.py): t_r = 10-90 % rise time (the paper does not define it); OS = overshoot past "
         "the target in % of the step; t_s = time after which |e| stays below 100 nm (the record length if it never "
         "does, as the paper's 1.799 s); accuracy = max |e| over the last 0.2 s of the record; tracking max |xr - x| "
         "and e_rms over whole periods after the first. Standard deviations are sample (ddof = 1) over the reps.",

@@ -1,7 +1,7 @@
 """`nctf serve --config sim` (the bundled config/sim.toml, or any deployment file): the real-time controller service as two
-processes, the core (controller.service) and the front-end (controller.frontend) with
+processes, the core (controller.service.core) and the front-end (controller.service.frontend) with
 the ZeroMQ endpoints of docs/protocol.md, started and supervised by
-controller.launcher."""
+controller.service.launcher."""
 
 from __future__ import annotations
 
@@ -21,10 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller import deploy_config
-    from controller.launcher import serve
+    from controller.service.launcher import serve
     from hal.errors import NctfError
 
-    from controller.auth import check_endpoints
+    from controller.service.auth import check_endpoints
     try:
         cfg = deploy_config.load(args.config)  # fail here, naming file and key, before any process starts
         check_endpoints({"command": args.command or cfg.zmq.command, "telemetry": args.telemetry or cfg.zmq.telemetry},

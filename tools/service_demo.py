@@ -2,7 +2,7 @@
 subprocess (the service on the in-process emulated stage), and as a client: enable,
 run the paper's 1 mm step, a 2 mm / 10 mm/s / 0.5 m/s^2 move (with the deployment's
 feedforward setting, [loop] feedforward) and a 1 mm / 0.5 Hz sine, record the telemetry, print the
-section-4 metrics of both (controller.metrics) and the loop timing figures, write the
+section-4 metrics of both (controller.study.metrics) and the loop timing figures, write the
 traces (.npz) and plots (.png), and stop the service cleanly (SIGTERM, exit 0, final
 state disabled with zero current)."""
 
@@ -43,7 +43,7 @@ def _start(config: str, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
 
 
 def _collect(client: Any, seconds: float) -> tuple[dict[str, np.ndarray], int]:
-    from controller.client import concat
+    from controller.service.client import concat
     batches, gaps = [], 0
     t_end = time.monotonic() + seconds
     for b in client.subscribe(("tlm",), timeout_s=2.0):
@@ -62,8 +62,8 @@ def _timing(tr: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.client import Client
-    from controller.metrics import sine_metrics, step_metrics
+    from controller.service.client import Client
+    from controller.study.metrics import sine_metrics, step_metrics
     from tools.plot import plot
     from tools.record import save
 

@@ -6,7 +6,7 @@ no exceptions. The law owns its filters and its integrator (with anti-windup aga
 every step, for telemetry: `u_p1`, `u_p2`, `integral` (NCTF) or the PD and
 observer terms (PDDO), always under these three names (0.0 where meaningless).
 
-`ff_a` is the feedforward current of this tick (controller.feedforward), set by the
+`ff_a` is the feedforward current of this tick (controller.laws.feedforward), set by the
 loop before step(); the law adds it to its own output before the clamp, so that the
 anti-windup (NCTF) and the observer (PDDO) see the current actually commanded. It
 stays 0.0 with feedforward off: x + 0.0 == x, the paper's laws unchanged.

@@ -2,7 +2,7 @@
 
 f(x) = sign(x) * h(|x|), h linear between table points, held at its last value beyond
 the table. The NCT is N(e) = -f_nct(e) and the delta-block A(e') = -f_delta(e')
-(eq. 2; see controller/design_data.py): the minus signs are applied by the law.
+(eq. 2; see controller/laws/design_data.py): the minus signs are applied by the law.
 """
 
 from __future__ import annotations

@@ -5,12 +5,12 @@
     u_p2 = lambda (e'' - A(e'))                     delta: A(e') = -sign(e') g(|e'|)  (CM: 0)
     u_p  = u_p1 + u_p2
     i    = Kp u_p + Ki T sum_{j<=k} u_p[j]          Gc(z) = Kp + Ki T z/(z-1)
-         (+ i_ff, the feedforward of controller.feedforward, 0 unless switched on)
+         (+ i_ff, the feedforward of controller.laws.feedforward, 0 unless switched on)
 """
 
 from __future__ import annotations
 
-from controller.design_data import NctfDesign
+from controller.laws.design_data import NctfDesign
 from controller.laws.base import Law
 from controller.laws.curves import OddCurve
 from controller.laws.filters import FilteredDerivative

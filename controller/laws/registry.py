@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from controller.design_data import NctfDesign, pi_gains, stopping_distance_m
+from controller.laws.design_data import NctfDesign, pi_gains, stopping_distance_m
 from controller.laws.base import LAW_NAMES, Law
 from hal.errors import ConfigError
 
@@ -27,7 +27,7 @@ def make_law(name: str, *, design: NctfDesign, pddo: dict, period_s: float, curr
     raise ConfigError(f"unknown control law {name!r}; known laws: {', '.join(LAW_NAMES)}")
 
 
-_stopping_distance_m = stopping_distance_m   # the one definition is controller.design_data's
+_stopping_distance_m = stopping_distance_m   # the one definition is controller.laws.design_data's
 
 
 def paper_design(

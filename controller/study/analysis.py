@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import control
 import numpy as np
 
-from controller.design_data import NctfDesign
+from controller.laws.design_data import NctfDesign
 from controller.laws.filters import tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.pddo import PddoParams
 from sim_backend.params import CONDITIONS as STAGE_CONDITIONS

@@ -1,6 +1,6 @@
-"""The real-time core of the controller service: the loop of controller.loop under
-the absolute-deadline clock of controller.rt, the safety supervisor, and a bounded,
-never-blocking channel to the front-end (controller.frontend), which owns every
+"""The real-time core of the controller service: the loop of controller.loop.tick under
+the absolute-deadline clock of controller.rt.clock, the safety supervisor, and a bounded,
+never-blocking channel to the front-end (controller.service.frontend), which owns every
 socket that faces clients (docs/service.md, "Two processes").
 
 Per period, after write() and outside the critical section, the core closes a
@@ -25,15 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from controller import logs
-from controller import protocol as P
-from controller.channel import K_HB, K_REQ, CoreChannel
+from controller.service import logs
+from controller.service import protocol as P
+from controller.service.channel import K_HB, K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
-from controller.loop import ControlLoop
-from controller.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
-from controller.rt import RtClock, VirtualClock, schedule, setup_realtime, undo_realtime
-from controller.supervisor import Supervisor
-from controller.trajectory import Buffered, Hold, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
+from controller.loop.tick import ControlLoop
+from controller.loop.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
+from controller.rt.clock import RtClock, VirtualClock, schedule
+from controller.rt.setup import setup_realtime, undo_realtime
+from controller.loop.supervisor import Supervisor
+from controller.loop.trajectory import Buffered, Hold, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
@@ -48,7 +49,7 @@ def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
     """All laws of LAW_NAMES that the config makes available, built before the loop
     starts (a switch then only swaps a reference)."""
     from controller.laws.registry import LAW_NAMES, make_law, paper_design
-    from controller.design_data import load_design
+    from controller.laws.design_data import load_design
     from controller.laws.pddo import load_pddo_all
 
     design_path = cfg.resolve(cfg.loop.design)
@@ -74,10 +75,10 @@ def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
 def build_feedforward(cfg: DeployConfig, log: Any):
     """The feedforward of the design file's [feedforward] table (None if it has none;
     an error if the deployment asks for it then) and the acceptance check built on the
-    same identified plant (controller.feasibility)."""
-    from controller.design_data import load_design
-    from controller.feasibility import Feasibility
-    from controller.feedforward import Feedforward, load_feedforward
+    same identified plant (controller.loop.feasibility)."""
+    from controller.laws.design_data import load_design
+    from controller.loop.feasibility import Feasibility
+    from controller.laws.feedforward import Feedforward, load_feedforward
     path = cfg.resolve(cfg.loop.design)
     ffd = load_feedforward(path) if path.exists() else None
     if ffd is None and cfg.loop.feedforward:
@@ -126,7 +127,7 @@ class Service:
         self.laws = laws if laws is not None else build_laws(cfg, self.log)
         if cfg.loop.controller not in self.laws:
             raise HalError(f"controller {cfg.loop.controller!r} is not available; have {sorted(self.laws)}")
-        from controller.trajectory import Reference
+        from controller.loop.trajectory import Reference
         self.reference = Reference(0.0)
         self.supervisor = Supervisor(self.axis, cfg.limits, cfg.rt.overrun_fault_count, cfg.rt.overrun_window_s,
                                      cfg.rt.overrun_fault)
@@ -333,7 +334,7 @@ class Service:
             ref.set(seg)
             result = {"xr_final": seg.final_m, "duration_s": seg.duration_s, "a": a}
         elif cmd in ("acquire", "release"):
-            result = {"enforced": False}                 # control is the front-end's (controller.auth)
+            result = {"enforced": False}                 # control is the front-end's (controller.service.auth)
         elif cmd == "step":
             self._need_active(cmd)
             self._check_jump("a step of", a["target"])
@@ -764,7 +765,7 @@ def core_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-rt", action="store_true")
     ap.add_argument("--frontend-wait-s", type=float, default=60.0)
     args = ap.parse_args(argv)
-    from controller.channel import die_with_parent
+    from controller.service.channel import die_with_parent
     die_with_parent()
     if os.getppid() == 1:                              # the launcher is already gone
         return 1

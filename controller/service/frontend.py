@@ -1,7 +1,7 @@
 """The front-end process of the controller service (docs/service.md, "Two
 processes"): every socket that faces clients, all decoding and validation, rate
 limits, subscriptions, status and logging. It talks to the real-time core only
-through controller.channel, so nothing a client does reaches the loop except an
+through controller.service.channel, so nothing a client does reaches the loop except an
 already validated, compact request, at most `commands_per_tick` per period.
 
     ROUTER (commands)  <- clients       XPUB (telemetry) -> subscribers
@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 import zmq
 
-from controller import auth as A
-from controller import channel as C
-from controller import protocol as P
-from controller.trajectory import spline_coefficients
+from controller.service import auth as A
+from controller.service import channel as C
+from controller.service import protocol as P
+from controller.loop.trajectory import spline_coefficients
 from hal.errors import NctfError
 
 EXIT_CORE_LOST = 3
@@ -60,7 +60,7 @@ class TokenBucket:
 
 class FrontEnd:
     def __init__(self, cfg: Any, runtime_dir: str, log: Any, log_stream: Any = None) -> None:
-        from controller.service import build_feedforward, ranges_of
+        from controller.service.core import build_feedforward, ranges_of
         self.cfg = cfg
         _, self.feasibility = build_feedforward(cfg, log)
         self.z = cfg.zmq
@@ -222,7 +222,7 @@ class FrontEnd:
         args = dict(req.args)
         if cmd == "trajectory":
             # the costly part of a trajectory is done here, not in the core: the spline
-            # (controller.trajectory) and the check that the amplifier can follow it
+            # (controller.loop.trajectory) and the check that the amplifier can follow it
             pts = args["points"]
             coeffs = spline_coefficients(pts)[1:]         # c1, c2, c3 (c0 is the points)
             why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], args["dt"])
@@ -505,7 +505,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-file", default=None)
     args = ap.parse_args(argv)
     C.die_with_parent()
-    from controller import deploy_config, logs
+    from controller import deploy_config
+    from controller.service import logs
     cfg = deploy_config.load(args.config)
     z = dataclasses.replace(cfg.zmq, command=args.command or cfg.zmq.command,
                             telemetry=args.telemetry or cfg.zmq.telemetry)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from config import resolve as resolve_config
-from controller import channel as C
+from controller.service import channel as C
 
 RESTARTS_PER_MINUTE = 5
 EXIT_STARTUP = 2
@@ -63,7 +63,7 @@ class Launcher:
         return out
 
     def start_core(self) -> bool:
-        cmd = [sys.executable, "-m", "controller.service", *self._common()]
+        cmd = [sys.executable, "-m", "controller.service.core", *self._common()]
         if self.seconds > 0:
             cmd += ["--seconds", repr(self.seconds)]
         if not self.realtime:
@@ -76,7 +76,7 @@ class Launcher:
         return True
 
     def start_front(self) -> None:
-        cmd = [sys.executable, "-m", "controller.frontend", *self._common()]
+        cmd = [sys.executable, "-m", "controller.service.frontend", *self._common()]
         if self.command:
             cmd += ["--command", self.command]
         if self.telemetry:

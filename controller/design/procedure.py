@@ -11,7 +11,7 @@ II  delta-block: the deceleration along the NCT, e''_delta = (d e'_NCT / d e) e'
 III Td = 1/(2 beta).
 IV  lambda = 1/(n beta).
 
-Beyond the paper: the feedforward's friction model (controller.feedforward) from the
+Beyond the paper: the feedforward's friction model (controller.laws.feedforward) from the
 same record, `identify_friction`: the end of the coast and the spring-back after the
 stop.
 """
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from controller.design_data import NctfDesign, pi_gains, stopping_distance_m
+from controller.laws.design_data import NctfDesign, pi_gains, stopping_distance_m
 from hal.errors import DesignError
 
 
@@ -248,7 +248,7 @@ def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray
 def feedforward_design(ident: Identified, fit: FrictionFit, lead_periods: float = 1.5):
     """The [feedforward] table: K and alpha of `identify` (the K of the NCTF gains) and
     the friction of `identify_friction`, all from the one open-loop record."""
-    from controller.feedforward import FeedforwardDesign
+    from controller.laws.feedforward import FeedforwardDesign
     return FeedforwardDesign(
         gain_m_per_s2_per_a=ident.gain_m_per_s2_per_a, alpha_1_per_s=max(0.0, ident.alpha_1_per_s),
         coulomb_m_per_s2=fit.coulomb_m_per_s2, static_m_per_s2=fit.static_m_per_s2,

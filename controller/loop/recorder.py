@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 #: channel -> (dtype, unit): the one list of the telemetry channels, in wire order; the
-#: protocol's tlm batches (controller.protocol.TLM_DTYPES) and recorded files
+#: protocol's tlm batches (controller.service.protocol.TLM_DTYPES) and recorded files
 #: (tools/record.py) take it from here, docs/protocol.md's table is checked against it
 #: (tests/test_single_source.py)
 CHANNELS: dict[str, tuple[str, str]] = {
@@ -21,7 +21,7 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "u_p1": ("<f8", "m/s, e' - e'_NCT (NCTF) / PD current (PDDO, A)"),
     "u_p2": ("<f8", "m/s, lambda (e'' - e''_delta) (AR-CM) / observer estimate (PDDO, A)"),
     "integral": ("<f8", "A, integral term"),
-    "i_ff": ("<f8", "A, feedforward current inside i (controller.feedforward; 0 when off)"),
+    "i_ff": ("<f8", "A, feedforward current inside i (controller.laws.feedforward; 0 when off)"),
     "late": ("<f8", "s, wake-up lateness"),
     "compute": ("<f8", "s, compute time of the tick"),
     "flags": ("<u4", "bit 0 active, bit 1 fault, bit 2 overrun skipped before, bits 8-15 fault code"),

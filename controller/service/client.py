@@ -26,7 +26,7 @@ from typing import Any, Iterator
 import numpy as np
 import zmq
 
-from controller import protocol as P
+from controller.service import protocol as P
 from hal.errors import NctfError
 
 
@@ -81,7 +81,7 @@ class CurveKeys:
 
     @classmethod
     def from_files(cls, key: str | Path, server_key: str | Path) -> "CurveKeys":
-        from controller.auth import load_public, load_secret
+        from controller.service.auth import load_public, load_secret
         public, secret = load_secret(key)
         return cls(public, secret, load_public(server_key))
 

@@ -9,14 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.design_data import NctfDesign
-from controller.feedforward import Feedforward, FeedforwardDesign
+from controller.laws.design_data import NctfDesign
+from controller.laws.feedforward import Feedforward, FeedforwardDesign
 from controller.laws.registry import make_law
-from controller.loop import ControlLoop, run_virtual
-from controller.metrics import sine_metrics, step_metrics
-from controller.recorder import Recorder
-from controller.supervisor import Limits, Supervisor
-from controller.trajectory import Move, Reference, Sine, Step
+from controller.loop.tick import ControlLoop, run_virtual
+from controller.study.metrics import sine_metrics, step_metrics
+from controller.loop.recorder import Recorder
+from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.trajectory import Move, Reference, Sine, Step
 from hal.registry import make_axis
 from sim_backend.params import StageParams
 

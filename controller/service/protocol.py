@@ -16,7 +16,7 @@ import msgpack
 import numpy as np
 
 from controller.laws.base import LAW_NAMES  # noqa: F401  (protocol.LAW_NAMES: the one list)
-from controller.recorder import CHANNELS
+from controller.loop.recorder import CHANNELS
 from hal.errors import NctfError
 
 VERSION = 1
@@ -28,7 +28,7 @@ OUT_OF_RANGE = "out_of_range"
 WRONG_STATE = "wrong_state"
 INTERNAL = "internal"
 BUSY = "busy"          # a rate, connection or queue limit of the front-end: retry later
-FORBIDDEN = "forbidden"  # the client's role does not allow the command (controller.auth)
+FORBIDDEN = "forbidden"  # the client's role does not allow the command (controller.service.auth)
 LOCKED = "locked"      # the command needs control, and this client does not hold it
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGUMENT, OUT_OF_RANGE, WRONG_STATE, INTERNAL, BUSY,
                FORBIDDEN, LOCKED)

@@ -285,7 +285,7 @@ class Reference:
     """The loop's setpoint generator: the active segment, swapped between ticks.
 
     After `next(t_s)`: `now` holds xr, xr', xr'' at t_s; `ahead` holds them at
-    t_s + `preview_s` (the feedforward's look-ahead, controller.feedforward; the same
+    t_s + `preview_s` (the feedforward's look-ahead, controller.laws.feedforward; the same
     object as `now` while preview_s is 0).
 
     `jump_m` is the size of a deliberate discontinuity of xr at this tick (a step

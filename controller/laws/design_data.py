@@ -84,7 +84,7 @@ def _fmt_list(xs: list[float]) -> str:
 
 def save_design(design: NctfDesign, path: str | Path, header: str = "", feedforward=None) -> None:
     """Write the design as TOML (a plain writer: no extra dependency); with
-    `feedforward` (a controller.feedforward.FeedforwardDesign) also its [feedforward]
+    `feedforward` (a controller.laws.feedforward.FeedforwardDesign) also its [feedforward]
     table."""
     lines = []
     if header:
@@ -99,8 +99,8 @@ def save_design(design: NctfDesign, path: str | Path, header: str = "", feedforw
         else:
             lines.append(f"{name} = {value!r}")
     if feedforward is not None:
-        from controller.feedforward import feedforward_lines
-        lines += ["", "# beyond the paper: feedforward from the reference (controller/feedforward.py)"]
+        from controller.laws.feedforward import feedforward_lines
+        lines += ["", "# beyond the paper: feedforward from the reference (controller/laws/feedforward.py)"]
         lines += feedforward_lines(feedforward)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text("\n".join(lines) + "\n")

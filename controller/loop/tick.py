@@ -16,11 +16,11 @@ import time
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis
 
-from controller.feedforward import Feedforward
+from controller.laws.feedforward import Feedforward
 from controller.laws.base import Law
-from controller.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, Recorder
-from controller.supervisor import Supervisor
-from controller.trajectory import Reference
+from controller.loop.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, Recorder
+from controller.loop.supervisor import Supervisor
+from controller.loop.trajectory import Reference
 
 
 class ControlLoop:
@@ -126,7 +126,7 @@ class ControlLoop:
             xr = ref.next(t_s)
             ff = self.feedforward
             if ff is not None and ff.enabled:
-                law.ff_a = ff.current(ref.ahead)     # i_ff from xr, xr', xr'' ahead (controller.feedforward)
+                law.ff_a = ff.current(ref.ahead)     # i_ff from xr, xr', xr'' ahead (controller.laws.feedforward)
                 law.ff_dist_a = ff.disturbance_a
             if axis.state == ACTIVE and axis.fault_code == FAULT_NONE and sup.fault_code == FAULT_NONE:
                 if ref.jump_m != 0.0:
@@ -164,7 +164,7 @@ class ControlLoop:
         return i
 
 
-_monotonic_ns = time.monotonic_ns   # the clock of controller.rt
+_monotonic_ns = time.monotonic_ns   # the clock of controller.rt.clock
 
 #: beyond this a reading is not a position on any stage (and NaN fails the test too)
 _X_MAX_M = 1.0

@@ -3,7 +3,7 @@ acceptance check of the service (issue 14, item 3), from the plant the design
 procedure identified, not only from the fixed [commands] ranges.
 
 A reference with speed v and acceleration a needs, by eq. 1 with the identified
-friction (controller.feedforward, FF-1/FF-2 at their largest),
+friction (controller.laws.feedforward, FF-1/FF-2 at their largest),
 
     i_need(v, a) = (|a| + alpha |v| + f_max) / K,   f_max = max(fs, fc)
 
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.feedforward import FeedforwardDesign
+from controller.laws.feedforward import FeedforwardDesign
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ Eq. 1 solved for the current along the reference (all terms in m/s^2, divided by
     g(v)  = fc + (fs - fc) exp(-(v/vs)^2)  Coulomb fc, static fs, Stribeck speed vs
 
 with K = Kf/M, alpha = cn/M, fc = Fc/M, fs = Fs/M, k0 = sigma0/M, d1 = sigma1/M, all
-identified from the design procedure's open-loop record (controller.design_procedure
+identified from the design procedure's open-loop record (controller.design.procedure
 .identify_friction). FF-2 is advanced once per tick with the exact solution for a
 constant speed over the reference's displacement dx of the period,
 
@@ -75,7 +75,7 @@ def load_feedforward(path: str | Path) -> FeedforwardDesign | None:
 
 
 def feedforward_lines(ffd: FeedforwardDesign) -> list[str]:
-    """The [feedforward] table as TOML lines (controller.design_data.save_design)."""
+    """The [feedforward] table as TOML lines (controller.laws.design_data.save_design)."""
     import json
     out = ["[feedforward]"]
     for name in FeedforwardDesign.__dataclass_fields__:

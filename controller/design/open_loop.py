@@ -14,8 +14,6 @@ refused (its timing would be distorted).
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import dataclasses
 import gc
 import math
@@ -27,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from controller.design_procedure import PulsePlan
-from controller.rt import RtClock, VirtualClock, setup_realtime, undo_realtime
-from controller.supervisor import Limits, Supervisor
+from controller.design.procedure import PulsePlan
+from controller.rt.clock import RtClock, VirtualClock
+from controller.rt.setup import munlockall, setup_realtime, undo_realtime
+from controller.loop.supervisor import Limits, Supervisor
 from hal.errors import FAULT_NAMES, FAULT_NONE, DesignError
 from hal.interfaces import Axis
 
@@ -118,14 +117,6 @@ def measure_position(axis: Axis, period_s: float, n: int = 25) -> float:
     return float(xs[len(xs) // 2])
 
 
-def _munlockall() -> None:
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        libc.munlockall()
-    except OSError:
-        pass
-
-
 def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, *,
                      clock: RtClock | VirtualClock | None = None, delay_periods: int = 1,
                      rt: Any = None, overrun_fault_count: int = 20, overrun_window_s: float = 1.0,
@@ -205,7 +196,7 @@ def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limit
         if rt is not None:
             undo_realtime()
             gc.unfreeze()
-            _munlockall()
+            munlockall()
             if affinity is not None:
                 try:
                     os.sched_setaffinity(0, affinity)

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.analysis import LoopAnalysis
-from controller.design_data import NctfDesign
-from controller.experiments import Input, simulate
-from controller.metrics import step_metrics
+from controller.study.analysis import LoopAnalysis
+from controller.laws.design_data import NctfDesign
+from controller.study.experiments import Input, simulate
+from controller.study.metrics import step_metrics
 from sim_backend.params import StageParams
 
 
@@ -89,7 +89,7 @@ def frictionless(params: StageParams) -> StageParams:
 
 
 def overshoot_pct(trace: dict[str, np.ndarray], height_m: float) -> float:
-    """Overshoot [%] of a step trace from 0 (controller/metrics.py's definition)."""
+    """Overshoot [%] of a step trace from 0 (controller/study/metrics.py's definition)."""
     return step_metrics(trace["t"], trace["xr"], trace["x"], 0.0, 0.0, height_m)["os_pct"]
 
 
