@@ -8,12 +8,11 @@ import re
 import typing
 from pathlib import Path
 
-from controller.study import analysis
-
 from controller import deploy_config
-
-from controller.service import protocol
 from controller.laws import registry
+from controller.service import protocol
+from controller.service.core import Service
+from controller.study import analysis
 from controller.laws.base import LAW_NAMES
 from controller.loop.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
 from sim_backend.params import CONDITIONS
@@ -29,6 +28,13 @@ def test_law_names_one_list() -> None:
     row = next(ln for ln in (ROOT / "docs" / "protocol.md").read_text().splitlines() if ln.startswith("| `controller` |"))
     named = re.findall(r"`([a-z]+(?:-[a-z]+)?)`", row.split("|")[2].split(";")[0])
     assert tuple(named[1:]) == LAW_NAMES, named   # named[0] is the argument `name`
+
+
+def test_every_command_has_one_handler() -> None:
+    """The core's dispatch table and the protocol's command table name the same commands."""
+    handled = set(Service._QUERIES) | set(Service._COMMANDS)
+    assert handled == set(protocol.COMMANDS)
+    assert not set(Service._QUERIES) & set(Service._COMMANDS)
 
 
 def test_telemetry_channels_one_list() -> None:

@@ -37,12 +37,10 @@ def machine() -> str:
 
 def bench_sim(seconds_simulated: float = 2.0, repeats: int = 5) -> dict[str, float]:
     """AR-CM closed loop on the emulated stage (1 mm step) under the virtual clock."""
-    import dataclasses
     from controller.laws.design_data import load_design
-    from controller.study.experiments import INPUTS, RunSpec, run_closed_loop
+    from controller.study.experiments import RunSpec, run_closed_loop
     from controller.laws.pddo import load_pddo_all
     from sim_backend.params import StageParams
-    from pathlib import Path
     from config import resolve as resolve_config
     design_path = resolve_config("config/design/sim-default.toml", missing_ok=True)
     if design_path.exists():

@@ -95,7 +95,6 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
           echo_priority: int = 20) -> dict:
     """Run the emulator (and the floor's echo) as subprocesses and the drivers here;
     returns the figures [s]."""
-    from drivers import cia402_framing as f
     from drivers.axis import make_hw_axis
 
     tmp = tempfile.mkdtemp(prefix="nctf-bench-")

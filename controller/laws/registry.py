@@ -4,7 +4,6 @@ design step I; section 3.2 I-IV, eq. 2)."""
 
 from __future__ import annotations
 
-import math
 
 from controller.laws.design_data import NctfDesign, pi_gains, stopping_distance_m
 from controller.laws.base import LAW_NAMES, Law

@@ -27,14 +27,15 @@ import numpy as np
 
 from controller.service import logs
 from controller.service import protocol as P
-from controller.service.channel import K_HB, K_REQ, CoreChannel
+from controller.service.build import build_axis, build_feedforward, build_laws, ranges_of
+from controller.service.channel import K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
 from controller.loop.tick import ControlLoop
 from controller.loop.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
 from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import setup_realtime, undo_realtime
 from controller.loop.supervisor import Supervisor
-from controller.loop.trajectory import Buffered, Hold, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
+from controller.loop.trajectory import Buffered, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
@@ -43,69 +44,6 @@ OVERRUN_CAUSES = ("wake", "read", "tick", "after")
 
 EXIT_OK = 0
 EXIT_TICK_EXCEPTION = 70   # EX_SOFTWARE
-
-
-def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
-    """All laws of LAW_NAMES that the config makes available, built before the loop
-    starts (a switch then only swaps a reference)."""
-    from controller.laws.registry import LAW_NAMES, make_law, paper_design
-    from controller.laws.design_data import load_design
-    from controller.laws.pddo import load_pddo_all
-
-    design_path = cfg.resolve(cfg.loop.design)
-    if design_path.exists():
-        design = load_design(design_path)
-        log.info("design", source="file", path=str(design_path))
-    else:
-        design = paper_design()
-        log.warning("design", source="paper_design", detail=f"{design_path} does not exist; using paper_design()")
-    pddo_path = cfg.resolve(cfg.loop.controllers)
-    pddo = load_pddo_all(pddo_path) if pddo_path.exists() else {}
-    if not pddo:
-        log.warning("pddo_unavailable", detail=f"{pddo_path} does not exist")
-    laws = {}
-    for name in LAW_NAMES:
-        if name.startswith("pddo") and name not in pddo:
-            continue
-        laws[name] = make_law(name, design=design, pddo=pddo, period_s=cfg.loop.period_s,
-                              current_limit_a=cfg.limits.current_clamp_a)
-    return laws
-
-
-def build_feedforward(cfg: DeployConfig, log: Any):
-    """The feedforward of the design file's [feedforward] table (None if it has none;
-    an error if the deployment asks for it then) and the acceptance check built on the
-    same identified plant (controller.loop.feasibility)."""
-    from controller.laws.design_data import load_design
-    from controller.loop.feasibility import Feasibility
-    from controller.laws.feedforward import Feedforward, load_feedforward
-    path = cfg.resolve(cfg.loop.design)
-    ffd = load_feedforward(path) if path.exists() else None
-    if ffd is None and cfg.loop.feedforward:
-        raise HalError(f"{cfg.path} [loop] feedforward = true, but the design file {path} has no [feedforward] "
-                       "table (re-run nctf design)")
-    gain = ffd.gain_m_per_s2_per_a if ffd else (load_design(path).gain_m_per_s2_per_a if path.exists() else 6.12 / 10.5)
-    feas = Feasibility.from_design(gain, ffd, cfg.limits.current_clamp_a, cfg.commands.current_fraction)
-    ff = Feedforward(ffd, cfg.loop.period_s) if ffd is not None else None
-    log.info("feedforward", available=ff is not None, enabled=bool(cfg.loop.feedforward), check=feas.source)
-    return ff, feas
-
-
-def build_axis(cfg: DeployConfig) -> Axis:
-    from hal.registry import make_axis
-    if cfg.loop.backend == "sim":
-        return make_axis("sim", cfg.stage_table, seed=cfg.loop.seed)
-    return make_axis("hw", cfg.hw_table, where=f"{cfg.hw_path} [hw]")
-
-
-def ranges_of(cfg: DeployConfig) -> P.Ranges:
-    """What out_of_range is judged against, from the deployment config."""
-    lim, cl = cfg.limits, cfg.commands
-    return P.Ranges(
-        soft_travel_m=lim.soft_travel_m, period_s=cfg.loop.period_s, v_max_m_per_s=cl.v_max_m_per_s,
-        a_max_m_per_s2=cl.a_max_m_per_s2, sine_amplitude_m=cl.sine_amplitude_m,
-        sine_frequency_hz=cl.sine_frequency_hz, sine_cycles_max=cl.sine_cycles_max,
-        trajectory_points_max=cl.trajectory_points_max, trajectory_dt_max_s=cl.trajectory_dt_max_s)
 
 
 class Service:
@@ -289,117 +227,140 @@ class Service:
         P.need_active(cmd, self.state)
 
     def execute(self, req: P.Request) -> dict[str, Any]:
-        cmd, a = req.cmd, req.args
-        loop, ref = self.loop, self.reference
-        t_next = (loop.k + 1) * self.period_s
-        if cmd == "ping":
-            return {"time_s": time.time(), "monotonic_s": time.monotonic(), "tick": loop.k}
-        if cmd == "status":
-            return self.status()
-        result: dict[str, Any] = {}
-        if cmd == "enable":
-            st = self.state
-            if st == "fault":
-                raise P.ProtocolError(P.WRONG_STATE, f"latched fault {self.status()['fault']!r}: reset first")
-            if st == "active":
-                result = {"already": True}
-            else:
-                try:
-                    loop.enable()
-                except LifecycleError as exc:
-                    raise P.ProtocolError(P.WRONG_STATE, str(exc)) from None
-        elif cmd == "disable":
-            loop.disable()
-        elif cmd == "estop":
-            self.supervisor.estop()
-            ref.hold(loop.x_m)
-        elif cmd == "reset":
-            if self.state != "fault":
-                result = {"already": True}
-            else:
-                why = self.supervisor.cause_persists()
-                if not self.supervisor.reset():
-                    why = why or f"the axis reports its cause persists: {self.axis.fault_detail or 'fault'}"
-                    raise P.ProtocolError(P.WRONG_STATE, f"cannot reset: {why}")
-                ref.hold(loop.x_m)
-        elif cmd == "hold":
-            ref.hold(ref.last_m)
-            result = {"xr": ref.last_m}
-        elif cmd == "stop":
-            # decelerated stop from the reference's present position and velocity
-            now = ref.now
-            a = stop_deceleration(now.p_m, now.v_m_per_s, self.cfg.commands.stop_a_m_per_s2, ref.segment,
-                                  self.ranges.soft_travel_m)
-            seg = Stop(ref.last_m, now.v_m_per_s, a, t_next)
-            ref.set(seg)
-            result = {"xr_final": seg.final_m, "duration_s": seg.duration_s, "a": a}
-        elif cmd in ("acquire", "release"):
-            result = {"enforced": False}                 # control is the front-end's (controller.service.auth)
-        elif cmd == "step":
-            self._need_active(cmd)
-            self._check_jump("a step of", a["target"])
-            ref.set(Step(ref.last_m, a["target"], t_next))
-            result = {"t0": t_next, "k0": loop.k + 1}
-        elif cmd == "move":
-            self._need_active(cmd)
-            seg = Move(ref.last_m, a["target"], a["v_max"], a["a_max"], t_next)
-            why = self.feasibility.check_move(seg.v, seg.a)
-            if why:
-                raise P.ProtocolError(P.OUT_OF_RANGE, why)
-            ref.set(seg)
-            result = {"duration_s": seg.duration_s, "t0": t_next}
-        elif cmd == "sine":
-            self._need_active(cmd)
-            off = a.get("offset", ref.last_m)
-            s = self.ranges.soft_travel_m
-            if abs(off) + a["amplitude"] > s:
-                raise P.ProtocolError(P.OUT_OF_RANGE, f"offset {off!r} m +- amplitude {a['amplitude']!r} m "
-                                                      f"leaves the soft travel +-{s} m")
-            self._check_jump("the sine starts at its offset,", off)
-            why = self.feasibility.check_sine(a["amplitude"], a["frequency"])
-            if why:
-                raise P.ProtocolError(P.OUT_OF_RANGE, why)
-            ref.set(Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0)))
-            result = {"t0": t_next, "offset": off}
-        elif cmd == "trajectory":
-            self._need_active(cmd)
-            pts = a["points"]
-            if isinstance(pts, (bytes, memoryview)):   # from the front-end: packed, spline computed and checked
-                pts = np.frombuffer(pts, dtype="<f8")
-            self._check_jump("the first trajectory point is", float(pts[0]))
-            coeffs = a.get("spline")
-            if coeffs is None:                         # in-process: do the front-end's part here
-                coeffs = spline_coefficients(pts)[1:]
-                why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], a["dt"])
-                if why:
-                    raise P.ProtocolError(P.OUT_OF_RANGE, why)
-            else:
-                coeffs = np.frombuffer(coeffs, dtype="<f8").reshape(3, -1)   # c1, c2, c3
-            seg = Buffered(pts, a["dt"], t_next, coeffs)
-            ref.set(seg)
-            result = {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
-        elif cmd == "controller":
-            name = a["name"]
-            if name not in self.laws:
-                raise P.ProtocolError(P.WRONG_STATE, f"controller {name!r} is not configured on this service "
-                                                     f"(have {', '.join(sorted(self.laws))})")
-            ff_want = a.get("feedforward", loop.feedforward_on)
-            if ff_want and loop.feedforward is None:
-                raise P.ProtocolError(P.WRONG_STATE, "no feedforward on this service: the design file has no "
-                                                     "[feedforward] table (re-run nctf design)")
-            if self.laws[name] is not loop.law or ff_want != loop.feedforward_on:
-                if self.state == "active":
-                    still = ref.segment.done(t_next) and abs(loop.xr_m - loop.x_m) <= self.cfg.loop.switch_error_m
-                    if not still:
-                        raise P.ProtocolError(P.WRONG_STATE, "controller switch needs the stage inactive or holding "
-                                              f"still (reference at rest, |e| <= {self.cfg.loop.switch_error_m} m)")
-                loop.set_law(self.laws[name])
-                loop.set_feedforward(loop.feedforward, ff_want)
-            result = {"controller": name, "feedforward": loop.feedforward_on}
-        self.log.info("command", cmd=cmd, id=req.id, **_loggable(a))
-        self._event("command", cmd=cmd, id=req.id, **_loggable(a))
+        """A validated request -> its result map (ProtocolError if refused now). Queries
+        answer at once; every other command is logged and published as an event."""
+        if req.cmd in self._QUERIES:
+            return self._QUERIES[req.cmd](self)
+        t_next = (self.loop.k + 1) * self.period_s       # a motion starts on the next tick
+        result = self._COMMANDS[req.cmd](self, req.args, t_next)
+        self.log.info("command", cmd=req.cmd, id=req.id, **_loggable(req.args))
+        self._event("command", cmd=req.cmd, id=req.id, **_loggable(req.args))
         self._check_state_change()
         return result
+
+    # -- one method per command: (args, t_next) -> result map -------------------------------
+    def _ping(self) -> dict[str, Any]:
+        return {"time_s": time.time(), "monotonic_s": time.monotonic(), "tick": self.loop.k}
+
+    def _enable(self, a: dict, t_next: float) -> dict[str, Any]:
+        st = self.state
+        if st == "fault":
+            raise P.ProtocolError(P.WRONG_STATE, f"latched fault {self.status()['fault']!r}: reset first")
+        if st == "active":
+            return {"already": True}
+        try:
+            self.loop.enable()
+        except LifecycleError as exc:
+            raise P.ProtocolError(P.WRONG_STATE, str(exc)) from None
+        return {}
+
+    def _disable(self, a: dict, t_next: float) -> dict[str, Any]:
+        self.loop.disable()
+        return {}
+
+    def _estop(self, a: dict, t_next: float) -> dict[str, Any]:
+        self.supervisor.estop()
+        self.reference.hold(self.loop.x_m)
+        return {}
+
+    def _reset(self, a: dict, t_next: float) -> dict[str, Any]:
+        if self.state != "fault":
+            return {"already": True}
+        why = self.supervisor.cause_persists()
+        if not self.supervisor.reset():
+            why = why or f"the axis reports its cause persists: {self.axis.fault_detail or 'fault'}"
+            raise P.ProtocolError(P.WRONG_STATE, f"cannot reset: {why}")
+        self.reference.hold(self.loop.x_m)
+        return {}
+
+    def _hold(self, a: dict, t_next: float) -> dict[str, Any]:
+        ref = self.reference
+        ref.hold(ref.last_m)
+        return {"xr": ref.last_m}
+
+    def _stop(self, a: dict, t_next: float) -> dict[str, Any]:
+        """Decelerated stop from the reference's present position and velocity."""
+        ref = self.reference
+        now = ref.now
+        acc = stop_deceleration(now.p_m, now.v_m_per_s, self.cfg.commands.stop_a_m_per_s2, ref.segment,
+                                self.ranges.soft_travel_m)
+        seg = Stop(ref.last_m, now.v_m_per_s, acc, t_next)
+        ref.set(seg)
+        return {"xr_final": seg.final_m, "duration_s": seg.duration_s, "a": acc}
+
+    def _control(self, a: dict, t_next: float) -> dict[str, Any]:
+        return {"enforced": False}                 # control is the front-end's (controller.service.auth)
+
+    def _step(self, a: dict, t_next: float) -> dict[str, Any]:
+        self._need_active("step")
+        self._check_jump("a step of", a["target"])
+        self.reference.set(Step(self.reference.last_m, a["target"], t_next))
+        return {"t0": t_next, "k0": self.loop.k + 1}
+
+    def _move(self, a: dict, t_next: float) -> dict[str, Any]:
+        self._need_active("move")
+        seg = Move(self.reference.last_m, a["target"], a["v_max"], a["a_max"], t_next)
+        why = self.feasibility.check_move(seg.v, seg.a)
+        if why:
+            raise P.ProtocolError(P.OUT_OF_RANGE, why)
+        self.reference.set(seg)
+        return {"duration_s": seg.duration_s, "t0": t_next}
+
+    def _sine(self, a: dict, t_next: float) -> dict[str, Any]:
+        self._need_active("sine")
+        off = a.get("offset", self.reference.last_m)
+        s = self.ranges.soft_travel_m
+        if abs(off) + a["amplitude"] > s:
+            raise P.ProtocolError(P.OUT_OF_RANGE, f"offset {off!r} m +- amplitude {a['amplitude']!r} m "
+                                                  f"leaves the soft travel +-{s} m")
+        self._check_jump("the sine starts at its offset,", off)
+        why = self.feasibility.check_sine(a["amplitude"], a["frequency"])
+        if why:
+            raise P.ProtocolError(P.OUT_OF_RANGE, why)
+        self.reference.set(Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0)))
+        return {"t0": t_next, "offset": off}
+
+    def _trajectory(self, a: dict, t_next: float) -> dict[str, Any]:
+        self._need_active("trajectory")
+        pts = a["points"]
+        if isinstance(pts, (bytes, memoryview)):   # from the front-end: packed, spline computed and checked
+            pts = np.frombuffer(pts, dtype="<f8")
+        self._check_jump("the first trajectory point is", float(pts[0]))
+        coeffs = a.get("spline")
+        if coeffs is None:                         # in-process: do the front-end's part here
+            coeffs = spline_coefficients(pts)[1:]
+            why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], a["dt"])
+            if why:
+                raise P.ProtocolError(P.OUT_OF_RANGE, why)
+        else:
+            coeffs = np.frombuffer(coeffs, dtype="<f8").reshape(3, -1)   # c1, c2, c3
+        seg = Buffered(pts, a["dt"], t_next, coeffs)
+        self.reference.set(seg)
+        return {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
+
+    def _controller(self, a: dict, t_next: float) -> dict[str, Any]:
+        loop, name = self.loop, a["name"]
+        if name not in self.laws:
+            raise P.ProtocolError(P.WRONG_STATE, f"controller {name!r} is not configured on this service "
+                                                 f"(have {', '.join(sorted(self.laws))})")
+        ff_want = a.get("feedforward", loop.feedforward_on)
+        if ff_want and loop.feedforward is None:
+            raise P.ProtocolError(P.WRONG_STATE, "no feedforward on this service: the design file has no "
+                                                 "[feedforward] table (re-run nctf design)")
+        if self.laws[name] is not loop.law or ff_want != loop.feedforward_on:
+            if self.state == "active":
+                still = self.reference.segment.done(t_next) and abs(loop.xr_m - loop.x_m) <= self.cfg.loop.switch_error_m
+                if not still:
+                    raise P.ProtocolError(P.WRONG_STATE, "controller switch needs the stage inactive or holding "
+                                          f"still (reference at rest, |e| <= {self.cfg.loop.switch_error_m} m)")
+            loop.set_law(self.laws[name])
+            loop.set_feedforward(loop.feedforward, ff_want)
+        return {"controller": name, "feedforward": loop.feedforward_on}
+
+    _QUERIES = {"ping": _ping, "status": lambda self: self.status()}
+    _COMMANDS = {"enable": _enable, "disable": _disable, "estop": _estop, "reset": _reset, "hold": _hold,
+                 "stop": _stop, "acquire": _control, "release": _control, "step": _step, "move": _move,
+                 "sine": _sine, "trajectory": _trajectory, "controller": _controller}
 
     def _poll_channel(self, now_ns: int) -> None:
         """At most commands_per_tick messages from the front-end (NOBLOCK)."""

@@ -32,6 +32,7 @@ import zmq
 from controller.service import auth as A
 from controller.service import channel as C
 from controller.service import protocol as P
+from controller.service.build import build_feedforward, ranges_of
 from controller.loop.trajectory import spline_coefficients
 from hal.errors import NctfError
 
@@ -60,7 +61,6 @@ class TokenBucket:
 
 class FrontEnd:
     def __init__(self, cfg: Any, runtime_dir: str, log: Any, log_stream: Any = None) -> None:
-        from controller.service.core import build_feedforward, ranges_of
         self.cfg = cfg
         _, self.feasibility = build_feedforward(cfg, log)
         self.z = cfg.zmq
