@@ -28,7 +28,7 @@ import pytest
 
 from controller.design import procedure as dp
 from controller.laws.design_data import load_design
-from controller.design.open_loop import ExperimentAborted, experiment_limits, run_open_loop_rt
+from controller.design.open_loop import ExperimentAborted, experiment_limits, run_open_loop
 from controller.rt.clock import VirtualClock
 from controller.loop.supervisor import Limits
 from drivers import cia402_framing as f
@@ -112,10 +112,10 @@ def test_a_simulated_stage_lives_through_skipped_ticks():
     and plant time stay the same time (without it the record would be shifted by 20
     periods and the NCT built from it distorted)."""
     pl = plan()
-    clean = run_open_loop_rt(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
+    clean = run_open_loop(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
     clock = VirtualClock()
     clock.add_lateness(40, 20.5 * PERIOD_S)
-    gap = run_open_loop_rt(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
+    gap = run_open_loop(configured_sim(), pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
                            max_overrun_fraction=0.5)
     assert gap.skipped_ticks == 20
     after = slice(70, 2000)
@@ -128,7 +128,7 @@ def test_skipped_ticks_are_counted_held_and_interpolated():
     for w in (10, 200, 400):           # three waits 1.5 periods late: one tick skipped each
         clock.add_lateness(w, 1.5 * PERIOD_S)
     ax = configured_sim()
-    rec = run_open_loop_rt(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock)
+    rec = run_open_loop(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock)
     assert rec.overruns == 3 and rec.skipped_ticks == 3 and rec.ticks_run == rec.ticks - 3
     # wait 10 woke 1.5 periods late: tick 10 skipped, its sample interpolated, tick 11 run on time
     x = rec.x_m
@@ -146,7 +146,7 @@ def test_too_many_overruns_refuse_the_design():
         clock.add_lateness(w, 1.2 * PERIOD_S)
     ax = configured_sim()
     with pytest.raises(DesignError, match="refused to build a design: 100 of 2718 ticks"):
-        run_open_loop_rt(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
+        run_open_loop(ax, pl, PERIOD_S, experiment_limits(Limits(), 20e-3), clock=clock,
                          overrun_fault_count=1000)
     assert ax.stage.applied_current_a == 0.0
 
@@ -169,7 +169,7 @@ def test_fault_mid_pulse_aborts_with_its_name_and_zero_current():
     ax = BeamLostAt(30)                # inside the 67-tick pulse
     ax.configure(PERIOD_S)
     with pytest.raises(ExperimentAborted, match="'beam' fault") as ei:
-        run_open_loop_rt(ax, plan(), PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
+        run_open_loop(ax, plan(), PERIOD_S, experiment_limits(Limits(), 20e-3), clock=VirtualClock())
     assert ei.value.fault == "beam"
     assert ax.state == "fault" and ax.stage.applied_current_a == 0.0 and ax._pending_a == 0.0
 
@@ -180,7 +180,7 @@ def test_soft_travel_applies_and_following_error_does_not():
     ax = configured_sim()
     # a 9.4 mm pulse under a 5 mm soft travel limit (plan checked against 20 mm): tripped on the way
     with pytest.raises(ExperimentAborted, match="'travel' fault"):
-        run_open_loop_rt(ax, plan(), PERIOD_S, lim, clock=VirtualClock())
+        run_open_loop(ax, plan(), PERIOD_S, lim, clock=VirtualClock())
     assert 5e-3 < ax.stage.position_m < 6e-3 and ax.stage.applied_current_a == 0.0
 
 

@@ -5,7 +5,8 @@ file that the controller config points to; plus the Fig. 3a drawing.
 Without --config the experiment runs on the in-process `sim` stage under the virtual
 clock. With --config (a deployment file: config/stage-pc.toml, config/emulated.toml,
 config/sim.toml) it runs on that deployment's backend, built as the service builds it,
-under the real-time clock at the deployment's period (controller.design.open_loop)."""
+under the real-time clock at the deployment's period. This module parses the arguments,
+calls controller.design.session and writes the design file, the record and the figure."""
 
 from __future__ import annotations
 
@@ -17,11 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.design import session
 from controller.laws.design_data import save_design
-from controller.design import procedure as dp
 from hal import config as cfg
 from hal.errors import DesignError, NctfError
-from hal.registry import make_axis
 from sim_backend.params import StageParams
 
 DEFAULT_OUT = "config/design/sim-default.toml"
@@ -69,114 +69,33 @@ def _source() -> str:
     return "nctf design " + " ".join(words) + f" ({datetime.date.today().isoformat()})"
 
 
-def run_design_rt(args: argparse.Namespace) -> tuple:
-    """The experiment on the deployment's backend under the real-time clock."""
-    from controller import deploy_config
-    from controller.design.open_loop import (ExperimentAborted, StopRequest, experiment_limits, measure_position,
-                                         run_open_loop_rt)
-    from controller.rt.clock import RtClock
-    from controller.service.core import build_axis
-
-    dep = deploy_config.load(args.config)
-    backend = dep.loop.backend
-    if args.backend not in (None, backend):
-        raise DesignError(f"--backend {args.backend} contradicts {args.config} [loop] backend = {backend!r}")
-    # nominal parameters for the pulse: a --stage file, else the deployment's [stage] (sim: the stage
-    # itself; hw: StageParams defaults = Table 1, unless the file has a [stage] table)
-    stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else dep.stage
-    period_s = dep.loop.period_s
-    if args.delay_periods is not None:
-        delay = args.delay_periods
-    else:
-        delay = int(round(dep.stage.delay_periods)) if backend == "sim" else 1
-    if abs(args.current) > dep.limits.current_clamp_a:
-        raise DesignError(f"open-loop experiment refused: pulse {args.current:g} A exceeds the deployment's "
-                          f"current clamp {dep.limits.current_clamp_a:g} A ([limits] current_clamp_a)")
-    limits = experiment_limits(dep.limits, args.travel_limit)
-    axis = build_axis(dep)
-    with StopRequest() as stop:
-        axis.configure(period_s)
-        try:
-            start_m = measure_position(axis, period_s)
-            try:
-                plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
-                                     viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
-                                     peak_speed_m_per_s=args.peak_speed, current_a=args.current,
-                                     start_m=start_m, travel_limit_m=limits.soft_travel_m)
-            except DesignError as exc:
-                raise DesignError(f"{exc} (measured start of the table: {start_m * 1e3:.3f} mm)") from None
-            if stop.requested:
-                raise ExperimentAborted(f"interrupted by {stop.reason} before the experiment; no design written",
-                                        stop.reason)
-            print(f"nctf design: open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms from "
-                  f"{start_m * 1e3:.3f} mm on the {backend} backend ({dep.path}), record {plan.record_s:.2f} s at "
-                  f"{period_s * 1e6:.0f} us", file=sys.stderr, flush=True)
-            rec = run_open_loop_rt(axis, plan, period_s, limits, clock=RtClock(dep.rt.spin_s), delay_periods=delay,
-                                   rt=dep.rt, overrun_fault_count=dep.rt.overrun_fault_count,
-                                   overrun_window_s=dep.rt.overrun_window_s,
-                                   overrun_fault=dep.rt.overrun_fault,
-                                   max_overrun_fraction=args.max_overrun_fraction, start_m=start_m, stop=stop)
-        finally:
-            axis.close()
-    design, info = dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a, beta_1_per_s=args.beta, n=args.n,
-                                         zeta=args.zeta, wn_rad_per_s=args.wn, source=_source())
-    info["backend"] = backend
-    info["rt"] = rec
-    info["delay_periods"] = delay
-    info["config"] = str(args.config)
-    return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
+def _choices(args: argparse.Namespace) -> session.Choices:
+    return session.Choices(beta_1_per_s=args.beta, n=args.n, zeta=args.zeta, wn_rad_per_s=args.wn)
 
 
-def save_record(path: str | Path, plan: dp.PulsePlan, record: tuple, backend: str) -> None:
-    t, x, i_applied = record
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, t_s=t, x_m=x, i_applied_a=i_applied, pulse_current_a=plan.current_a,
-                        pulse_duration_s=plan.duration_s, predicted_travel_m=plan.predicted_travel_m,
-                        backend=backend)
+def _pulse(args: argparse.Namespace) -> session.Pulse:
+    return session.Pulse(current_a=args.current, peak_speed_m_per_s=args.peak_speed, travel_limit_m=args.travel_limit)
 
 
-def design_from_saved(args: argparse.Namespace) -> tuple:
-    """Steps I-IV on a record saved by --record: no experiment, nothing moves."""
-    try:
-        with np.load(args.from_record) as z:
-            t, x, i_applied = z["t_s"], z["x_m"], z["i_applied_a"]
-            plan = dp.PulsePlan(current_a=float(z["pulse_current_a"]), duration_s=float(z["pulse_duration_s"]),
-                                record_s=float(t[-1] + (t[1] - t[0])), predicted_peak_speed_m_per_s=float("nan"),
-                                predicted_travel_m=float(z["predicted_travel_m"]))
-            backend = f"{z['backend']} (saved record {args.from_record})"
-    except (OSError, KeyError, ValueError) as exc:
-        raise DesignError(f"{args.from_record}: not an open-loop record saved by nctf design --record ({exc})") from None
-    design, info = dp.design_from_record(t, x, i_applied, beta_1_per_s=args.beta, n=args.n, zeta=args.zeta,
-                                         wn_rad_per_s=args.wn, source=_source())
-    info["backend"] = backend
-    return design, info, plan, (t, x, i_applied)
-
-
-def run_design(args: argparse.Namespace) -> tuple:
+def run_design(args: argparse.Namespace) -> session.Result:
+    """The arguments -> one design run (controller.design.session)."""
     if getattr(args, "from_record", None):
-        return design_from_saved(args)
+        return session.from_saved(args.from_record, _choices(args), _source())
+    stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else None
     if getattr(args, "config", None):
-        return run_design_rt(args)
-    stage = cfg.load(StageParams, args.stage, section="stage") if args.stage else StageParams()
+        from controller import deploy_config
+        dep = deploy_config.load(args.config)
+        result = session.on_deployment(
+            dep, _pulse(args), _choices(args), _source(), stage=stage, backend=args.backend,
+            delay_periods=args.delay_periods, max_overrun_fraction=args.max_overrun_fraction,
+            announce=lambda text: print(f"nctf design: {text}", file=sys.stderr, flush=True))
+        result[1]["config"] = str(args.config)
+        return result
     if args.backend not in (None, "sim"):
         raise DesignError("without --config the design experiment runs on the 'sim' backend under the virtual "
                           "clock; for hardware give the deployment file: nctf design --config config/stage-pc.toml")
-    plan = dp.plan_pulse(mass_kg=stage.m_eff_kg, force_constant_n_per_a=stage.force_constant_n_per_a,
-                         viscous_n_s_per_m=stage.cn_eff_n_s_per_m, coulomb_n=stage.fc_eff_n,
-                         peak_speed_m_per_s=args.peak_speed, current_a=args.current,
-                         start_m=stage.initial_position_m, travel_limit_m=args.travel_limit)
-    axis = make_axis("sim", {}, params=stage, seed=args.seed)
-    axis.configure(args.period)
-    delay = int(round(stage.delay_periods)) if getattr(args, "delay_periods", None) is None else args.delay_periods
-    try:
-        t, x, i_applied = dp.open_loop_experiment(axis, plan, args.period, travel_limit_m=args.travel_limit,
-                                                  delay_periods=delay)
-    finally:
-        axis.close()
-    design, info = dp.design_from_record(t, x, i_applied, beta_1_per_s=args.beta, n=args.n, zeta=args.zeta,
-                                         wn_rad_per_s=args.wn, source=_source())
-    info["backend"] = "sim"
-    return design, info, plan, (t, x, i_applied)
+    return session.on_sim(stage or StageParams(), _pulse(args), _choices(args), _source(), period_s=args.period,
+                          seed=args.seed, delay_periods=getattr(args, "delay_periods", None))
 
 
 def draw(design, info, path: str | Path) -> None:
@@ -226,30 +145,10 @@ def run(args: argparse.Namespace) -> int:
     except NctfError as exc:              # config or device errors at start-up
         print(f"nctf design: {exc}", file=sys.stderr)
         return 1
-    ident = info["identified"]
-    header = (f"NCTF design produced by the paper's procedure (section 3.2) on the {info['backend']} backend.\n"
-              f"Regenerate with: {design.source}\n"
-              f"open-loop pulse {plan.current_a:g} A for {plan.duration_s * 1e3:.1f} ms; identified K = "
-              f"{ident.gain_m_per_s2_per_a:.4f} m/s^2/A, alpha = {ident.alpha_1_per_s:.3f} 1/s, "
-              f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um; "
-              f"{info['bridged_samples']} record samples bridged (device stalls)")
-    rec = info.get("rt")
-    if rec is not None:
-        applied = ", ".join(r["step"] for r in rec.rt_report if r["applied"]) or "none"
-        header += (f"\nreal-time run from {info['config']} at {rec.t_s[1] * 1e6:.0f} us: start {rec.start_m * 1e3:.4f} mm, "
-                   f"{rec.ticks} ticks, {rec.overruns} overruns ({rec.skipped_ticks} ticks skipped, "
-                   f"{100 * rec.overrun_fraction:.2f} %), max lateness {rec.late_max_s * 1e6:.0f} us; "
-                   f"applied current = command delayed {info['delay_periods']} period(s) (eq. 3); "
-                   f"real-time set-up applied: {applied}")
-    fr = info["friction"]
-    header += (f"\nfeedforward friction (beyond the paper) from the same record, {fr.t_start_s:.3f}-{fr.t_end_s:.3f} s "
-               f"(end of the coast and the spring-back after the stop): Coulomb {fr.coulomb_m_per_s2:.4f}, static "
-               f"{fr.static_m_per_s2:.4f} m/s^2, Stribeck speed {fr.stribeck_velocity_m_per_s * 1e3:.3f} mm/s, "
-               f"pre-sliding stiffness {fr.presliding_stiffness_1_per_s2:.0f} 1/s^2 and damping "
-               f"{fr.presliding_damping_1_per_s:.2f} 1/s")
+    header = session.describe(design, info, plan)
     save_design(design, args.out, header=header, feedforward=info["feedforward"])
     if getattr(args, "record", None):
-        save_record(args.record, plan, record, info["backend"])
+        session.save_record(args.record, plan, record, info["backend"])
         print(f"wrote the open-loop record {args.record}")
     if args.figure:
         draw(design, info, args.figure)

@@ -1,6 +1,7 @@
-"""Step I of the design procedure (section 3.2) on a deployment's own backend: the
-open-loop current pulse under the real-time clock (absolute deadlines t0 + k T), with
-the deployment's supervisor checking every tick, recorded for design_from_record.
+"""Step I of the design procedure (section 3.2): the open-loop current pulse, recorded
+for design_from_record. One runner for both clocks: the real-time clock (absolute
+deadlines t0 + k T) on a deployment's backend, the virtual clock on the in-process
+stage; the supervisor checks every tick in both.
 
 The loop per tick: wait for deadline k, read x, supervisor check (soft travel, current
 clamp, sensor/actuator faults; no following error, the pulse has no reference), write
@@ -117,7 +118,7 @@ def measure_position(axis: Axis, period_s: float, n: int = 25) -> float:
     return float(xs[len(xs) // 2])
 
 
-def run_open_loop_rt(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, *,
+def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, *,
                      clock: RtClock | VirtualClock | None = None, delay_periods: int = 1,
                      rt: Any = None, overrun_fault_count: int = 20, overrun_window_s: float = 1.0,
                      overrun_fault: bool = True, max_overrun_fraction: float = 0.03, start_m: float = 0.0,

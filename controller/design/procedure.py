@@ -260,34 +260,6 @@ def feedforward_design(ident: Identified, fit: FrictionFit, lead_periods: float 
                 f"spring-back {fit.springback_m * 1e6:.2f} um), rms residual {fit.rms_residual_m * 1e9:.2f} nm"))
 
 
-def open_loop_experiment(axis, plan: PulsePlan, period_s: float, *, travel_limit_m: float = 20e-3,
-                         delay_periods: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Run the designed pulse on `axis` (configured, inactive) under the virtual clock.
-    Returns t [s], measured x [m] and the current applied [A] at each sample (the
-    command delayed by `delay_periods`, eq. 3). The axis is disabled on every exit; a
-    position beyond the travel limit aborts with DesignError."""
-    n = int(round(plan.record_s / period_s))
-    n_pulse = int(round(plan.duration_s / period_s))
-    t = np.arange(n) * period_s
-    x = np.zeros(n)
-    cmd = np.zeros(n)
-    axis.enable()
-    try:
-        for k in range(n):
-            xk = axis.read()
-            if axis.fault_code:
-                raise DesignError(f"{axis.name}: fault during the open-loop experiment: {axis.fault_detail}")
-            if abs(xk) > travel_limit_m:
-                raise DesignError(f"open-loop experiment aborted: position {1e3 * xk:.2f} mm beyond +-{1e3 * travel_limit_m:.1f} mm")
-            x[k] = xk
-            cmd[k] = plan.current_a if k < n_pulse else 0.0
-            axis.write(cmd[k])
-    finally:
-        axis.disable()
-    applied = np.concatenate([np.zeros(delay_periods), cmd[:-delay_periods]]) if delay_periods else cmd
-    return t, x, applied
-
-
 # -- beyond the paper: the friction model of the feedforward, from the same record ---------
 @dataclass(frozen=True)
 class FrictionFit:
