@@ -55,6 +55,20 @@ def test_filtered_derivative_ramp_converges_to_slope_and_reset_is_bumpless():
     assert y == pytest.approx(0.3, rel=1e-6)
 
 
+def test_filtered_derivative_series_is_the_tick_filter_over_an_array():
+    """One D(z): the array form used by the analysis and the report gives, sample for
+    sample, what the law's filter gives tick by tick (started at rest at v[0])."""
+    import numpy as np
+
+    from controller.laws.filters import filtered_derivative_series
+    rng = np.random.default_rng(3)
+    v = np.cumsum(rng.normal(0.0, 1e-6, 500)) + 2e-3
+    d = FilteredDerivative(T, 1.5e-3)
+    d.reset(float(v[0]))
+    by_tick = np.array([d.step(float(x)) for x in v])
+    assert np.allclose(filtered_derivative_series(v, T, 1.5e-3), by_tick, rtol=1e-9, atol=1e-12)
+
+
 # -- Biquads ----------------------------------------------------------------------------
 
 def test_tustin_lowpass_coefficients_by_hand():

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.study import analysis_data
 from tools import analyze, paper_report
 
 REPO = Path(__file__).resolve().parents[1]
@@ -141,12 +142,12 @@ def coefficient_error(char_poly: np.ndarray, committed_row: dict) -> float:
 def analysis_mismatches(design, pddo, committed: list[dict]) -> list[str]:
     """Rows that differ from the committed ones beyond the tolerances above (empty: the
     committed analysis is current)."""
-    now = analyze.pole_data(design, pddo)
+    now = analysis_data.pole_data(design, pddo)
     assert [(r["label"], r["condition"]) for r in now] == [(r["label"], r["condition"]) for r in committed]
     bad = []
     for a, b in zip(now, committed):
         where = f"{a['label']} {a['condition']}"
-        lp = analyze.make_loop(design, pddo, a["law"], a["n"], a["condition"])
+        lp = analysis_data.make_loop(design, pddo, a["law"], a["n"], a["condition"])
         err = coefficient_error(lp.char_poly, b)
         if err > COEFF_REL_TOL:
             bad.append(f"{where}: characteristic polynomial differs by {err:.1e} (tolerance {COEFF_REL_TOL:.0e})")

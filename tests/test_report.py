@@ -10,6 +10,8 @@ import json
 import numpy as np
 import pytest
 
+from controller.laws.filters import filtered_derivative_series
+from controller.study import claims as C
 from tools import report as R
 
 CONDS = ("default", "mass_x2", "friction_x4")
@@ -33,14 +35,14 @@ def passing_results() -> dict:
             "cm": _step(0.05, 40.0 if cond == "mass_x2" else 5.0, 1.1, 20e-9),
             "pddo-a": _step(0.2, 0.01, 1.8 if fr else 1.0, 10e-9),
             "pddo-b": _step(0.03, 35.0, 1.8 if fr else 0.9, 5e-9),
-        } for inp in R.STEPS}
+        } for inp in C.STEPS}
         res["tracking"][cond] = {inp: {
             "ar-cm": _sine(0.80e-6, 0.3e-6), "cm": _sine(1.27e-6, 0.36e-6),
             "pddo-a": _sine(2.3e-6, 1.6e-6), "pddo-b": _sine(0.9e-6, 0.57e-6),
-        } for inp in R.SINES}
+        } for inp in C.SINES}
     lam = res["lambda"]["default"]
-    lam[R.LAMBDA_STEP] = {f"ar-cm_n{n}": _step(0.01, 1.0, 0.3, acc) for n, acc in ((1, 150e-9), (2, 50e-9), (3, 8e-9))}
-    lam[R.LAMBDA_SINE] = {f"ar-cm_n{n}": _sine(me, me / 4) for n, me in ((1, 8e-6), (2, 6e-6), (3, 4e-6))}
+    lam[C.LAMBDA_STEP] = {f"ar-cm_n{n}": _step(0.01, 1.0, 0.3, acc) for n, acc in ((1, 150e-9), (2, 50e-9), (3, 8e-9))}
+    lam[C.LAMBDA_SINE] = {f"ar-cm_n{n}": _sine(me, me / 4) for n, me in ((1, 8e-6), (2, 6e-6), (3, 4e-6))}
     return res
 
 
@@ -48,113 +50,113 @@ def _set(res, exp, cond, inp, ctrl, metric, value):
     res[exp][cond][inp][ctrl][metric] = [value, value]
 
 
-@pytest.mark.parametrize("fn", [f for _, _, f in R.CLAIMS])
+@pytest.mark.parametrize("fn", [f for _, _, f in C.CLAIMS])
 def test_every_claim_reproduced_on_the_papers_picture(fn):
     verdict, why = fn(passing_results())
-    assert verdict == R.REPRODUCED, why
+    assert verdict == C.REPRODUCED, why
 
 
 def test_c1_fails_on_overshoot_accuracy_or_no_settling():
     res = passing_results()
     _set(res, "positioning", "mass_x2", "step_1mm", "ar-cm", "os_pct", 1.5)
-    v, why = R.claim_c1(res)
-    assert v == R.PARTLY and "OS >= 1 %" in why and "1.5 %" in why
+    v, why = C.claim_c1(res)
+    assert v == C.PARTLY and "OS >= 1 %" in why and "1.5 %" in why
     res = passing_results()
     _set(res, "positioning", "default", "step_5mm", "ar-cm", "ts_s", 1.8)    # the record end: never settled
-    assert R.claim_c1(res, {"step_5mm": 1.8})[0] == R.PARTLY
-    assert R.claim_c1(res, {"step_5mm": 2.5})[0] == R.REPRODUCED              # settled within a longer record
+    assert C.claim_c1(res, {"step_5mm": 1.8})[0] == C.PARTLY
+    assert C.claim_c1(res, {"step_5mm": 2.5})[0] == C.REPRODUCED              # settled within a longer record
     for cond in CONDS:
         _set(res, "positioning", cond, "step_1mm", "ar-cm", "accuracy_m", 30e-9)
-    v, why = R.claim_c1(res)
-    assert v == R.NOT_REPRODUCED and "30 nm" in why
+    v, why = C.claim_c1(res)
+    assert v == C.NOT_REPRODUCED and "30 nm" in why
 
 
 def test_c2_needs_both_less_overshoot_and_shorter_settling():
     res = passing_results()
     _set(res, "positioning", "default", "step_1mm", "ar-cm", "ts_s", 1.2)    # CM 1.1 s
-    assert R.claim_c2(res)[0] == R.PARTLY
+    assert C.claim_c2(res)[0] == C.PARTLY
     for cond in CONDS:
-        for inp in R.STEPS:
+        for inp in C.STEPS:
             _set(res, "positioning", cond, inp, "ar-cm", "os_pct", 50.0)
-    assert R.claim_c2(res)[0] == R.NOT_REPRODUCED
+    assert C.claim_c2(res)[0] == C.NOT_REPRODUCED
 
 
 def test_c3_mass_robustness():
     res = passing_results()
     _set(res, "positioning", "mass_x2", "step_5mm", "cm", "os_pct", 5.0)
-    assert R.claim_c3(res)[0] == R.PARTLY
+    assert C.claim_c3(res)[0] == C.PARTLY
     _set(res, "positioning", "mass_x2", "step_1mm", "ar-cm", "os_pct", 2.0)
-    v, why = R.claim_c3(res)
-    assert v == R.NOT_REPRODUCED and "5 %" in why
+    v, why = C.claim_c3(res)
+    assert v == C.NOT_REPRODUCED and "5 %" in why
     # the default-condition overshoot does not enter C3
     res = passing_results()
     _set(res, "positioning", "default", "step_1mm", "cm", "os_pct", 0.0)
-    assert R.claim_c3(res)[0] == R.REPRODUCED
+    assert C.claim_c3(res)[0] == C.REPRODUCED
 
 
 def test_c4_one_pddo_b_overshoot_of_20_percent_breaks_every_condition():
     res = passing_results()
     _set(res, "positioning", "friction_x4", "step_1mm", "pddo-b", "os_pct", 20.0)
-    v, why = R.claim_c4(res)
-    assert v == R.PARTLY and "20 % (<= 30)" in why
+    v, why = C.claim_c4(res)
+    assert v == C.PARTLY and "20 % (<= 30)" in why
     for cond in CONDS:
-        for inp in R.STEPS:
+        for inp in C.STEPS:
             _set(res, "positioning", cond, inp, "pddo-b", "os_pct", 10.0)
-    assert R.claim_c4(res)[0] == R.NOT_REPRODUCED
+    assert C.claim_c4(res)[0] == C.NOT_REPRODUCED
 
 
 def test_c5_pddo_a_overshoot_and_longest_time_under_friction():
     res = passing_results()
     _set(res, "positioning", "mass_x2", "step_5mm", "pddo-a", "os_pct", 2.0)
-    assert R.claim_c5(res)[0] == R.PARTLY
+    assert C.claim_c5(res)[0] == C.PARTLY
     res = passing_results()
     _set(res, "positioning", "friction_x4", "step_1mm", "pddo-a", "ts_s", 0.5)   # AR-CM 0.7 s is longer
-    v, why = R.claim_c5(res)
-    assert v == R.PARTLY and "PDDO-A not longest" in why
+    v, why = C.claim_c5(res)
+    assert v == C.PARTLY and "PDDO-A not longest" in why
     # a long PDDO-A time under the default condition does not count for the friction part
     res = passing_results()
     _set(res, "positioning", "default", "step_1mm", "pddo-a", "ts_s", 0.1)
-    assert R.claim_c5(res)[0] == R.REPRODUCED
+    assert C.claim_c5(res)[0] == C.REPRODUCED
 
 
 def test_c6_rms_below_pddo_b():
     res = passing_results()
     _set(res, "tracking", "mass_x2", "sine_1mm_0p5hz", "ar-cm", "e_rms_m", 0.6e-6)   # PDDO-B 0.57 um
-    v, why = R.claim_c6(res)
-    assert v == R.PARTLY and "0.6 vs 0.57 um FAILS" in why
+    v, why = C.claim_c6(res)
+    assert v == C.PARTLY and "0.6 vs 0.57 um FAILS" in why
 
 
 def test_c7_lambda_n3_smallest():
     res = passing_results()
-    _set(res, "lambda", "default", R.LAMBDA_SINE, "ar-cm_n1", "max_err_m", 3e-6)
-    assert R.claim_c7(res)[0] == R.PARTLY
-    _set(res, "lambda", "default", R.LAMBDA_STEP, "ar-cm_n2", "accuracy_m", 5e-9)
-    assert R.claim_c7(res)[0] == R.NOT_REPRODUCED
+    _set(res, "lambda", "default", C.LAMBDA_SINE, "ar-cm_n1", "max_err_m", 3e-6)
+    assert C.claim_c7(res)[0] == C.PARTLY
+    _set(res, "lambda", "default", C.LAMBDA_STEP, "ar-cm_n2", "accuracy_m", 5e-9)
+    assert C.claim_c7(res)[0] == C.NOT_REPRODUCED
     del res["lambda"]
-    assert R.claim_c7(res)[0] == R.NOT_EVALUATED
+    assert C.claim_c7(res)[0] == C.NOT_EVALUATED
 
 
 def test_c8_reduction_percent_is_computed_on_the_default_condition():
     res = passing_results()                     # AR-CM 0.80 um vs CM 1.27 um: 37 %
-    v, why = R.claim_c8(res)
-    assert v == R.REPRODUCED and "reduction 37 %" in why
+    v, why = C.claim_c8(res)
+    assert v == C.REPRODUCED and "reduction 37 %" in why
     _set(res, "tracking", "default", "sine_50um_1hz", "ar-cm", "max_err_m", 1.2e-6)   # 5.5 %
-    v, why = R.claim_c8(res)
-    assert v == R.PARTLY and "5.51 %" in why
+    v, why = C.claim_c8(res)
+    assert v == C.PARTLY and "5.51 %" in why
     _set(res, "tracking", "default", "sine_50um_1hz", "ar-cm", "max_err_m", 1.5e-6)
-    assert R.claim_c8(res)[0] == R.NOT_REPRODUCED
+    assert C.claim_c8(res)[0] == C.NOT_REPRODUCED
 
 
 def test_fmt_three_significant_figures():
-    assert R.fmt(0.0741) == "0.0741" and R.fmt(42.71) == "42.7" and R.fmt(1.799) == "1.8"
-    assert R.fmt(2.5e-16) == "2.5e-16" and R.fmt(None) == "-" and R.fmt(float("nan")) == "nan"
+    assert C.fmt(0.0741) == "0.0741" and C.fmt(42.71) == "42.7" and C.fmt(1.799) == "1.8"
+    assert C.fmt(2.5e-16) == "2.5e-16" and C.fmt(None) == "-" and C.fmt(float("nan")) == "nan"
     assert R.cell(0.11, 0.074) == "0.11 (0.074)" and R.cell(0.11, None) == "0.11"
 
 
 def test_filtered_derivative_of_a_ramp_is_its_slope():
     period_s, td_s, v_m_per_s = 400e-6, 1.0 / 220.0, 2.5e-3
     t = np.arange(2000) * period_s
-    de = R.filtered_derivative(v_m_per_s * t, period_s, td_s)
+    de = filtered_derivative_series(v_m_per_s * t, period_s, td_s)
     assert de[0] == 0.0                                     # started at rest
     # first-order lag with pole Td / (T + Td): after 0.1 s (22 Td) it is at the slope
     np.testing.assert_allclose(de[t > 0.1], v_m_per_s, rtol=1e-6)
@@ -182,10 +184,10 @@ def _write_experiment(tmp_path):
     runs = []
     for cond in ("default", "mass_x2"):
         for exp, inp in (("positioning", "step_1mm"), ("tracking", "sine_50um_1hz")):
-            for ctrl in R.CONTROLLERS:
+            for ctrl in C.CONTROLLERS:
                 for rep in (0, 1):
                     runs.append(dict(experiment=exp, condition=cond, input=inp, controller=ctrl, rep=rep, n=0))
-    for inp in (R.LAMBDA_STEP, R.LAMBDA_SINE):
+    for inp in (C.LAMBDA_STEP, C.LAMBDA_SINE):
         for n in (1, 2, 3):
             for rep in (0, 1):
                 runs.append(dict(experiment="lambda", condition="default", input=inp, controller="ar-cm", rep=rep, n=n))
@@ -223,7 +225,7 @@ def _write_experiment(tmp_path):
                 design_file="config/design/x.toml", experiment=dict(reps=2, sensor_noise_m=1e-9, period_s=period_s),
                 stage=dict(mass_kg=10.5, coulomb_n=0.35), conditions={"default": {}, "mass_x2": {"mass_scale": 2.0}},
                 inputs={"step_1mm": {"record_s": 0.2}, "sine_50um_1hz": {"record_s": 0.2, "frequency_hz": 1.0},
-                        R.LAMBDA_STEP: {"record_s": 0.2}, R.LAMBDA_SINE: {"record_s": 0.2, "frequency_hz": 1.0}},
+                        C.LAMBDA_STEP: {"record_s": 0.2}, C.LAMBDA_SINE: {"record_s": 0.2, "frequency_hz": 1.0}},
                 design=design, wall_s=1.5, simulated_s=12.0, jobs=2)
     (out / "results.json").write_text(json.dumps({"meta": meta, "results": res, "runs": runs}))
     return out
@@ -261,7 +263,7 @@ def test_write_report_tables_claims_figures(tmp_path):
     picked = R.pick_traces(out, runs, R.scan_faults(out, runs))
     assert picked[("positioning", "default", "step_1mm", "cm")]["rep"] == 1
     assert picked[("positioning", "default", "step_1mm", "ar-cm")]["rep"] == 0
-    assert picked[("lambda", "default", R.LAMBDA_STEP, "ar-cm_n3")]["rep"] == 0
+    assert picked[("lambda", "default", C.LAMBDA_STEP, "ar-cm_n3")]["rep"] == 0
 
 
 def test_write_report_without_paper_values(tmp_path):
@@ -284,6 +286,6 @@ def test_standalone_cli(tmp_path, capsys):
 def test_claims_tolerate_missing_parts():
     res = copy.deepcopy(passing_results())
     del res["tracking"]
-    assert R.claim_c6(res)[0] == R.NOT_EVALUATED
-    assert R.claim_c8(res)[0] == R.NOT_EVALUATED
-    assert [c[2] for c in R.evaluate_claims(res)][:5] == [R.REPRODUCED] * 5
+    assert C.claim_c6(res)[0] == C.NOT_EVALUATED
+    assert C.claim_c8(res)[0] == C.NOT_EVALUATED
+    assert [c[2] for c in C.evaluate_claims(res)][:5] == [C.REPRODUCED] * 5

@@ -63,8 +63,9 @@ def test_conditions_one_list() -> None:
         pl = analysis.CONDITION_PLANTS[name]
         assert pl.mass_kg == nominal.mass_kg * scales.get("mass_scale", 1.0)
         assert pl.viscous_n_s_per_m == nominal.viscous_n_s_per_m * scales.get("viscous_scale", 1.0)
-    from tools import analyze, report
-    assert analyze.CONDITIONS == report.CONDITIONS == tuple(CONDITIONS)
+    from controller.study import analysis_data, claims
+    from tools import report
+    assert analysis_data.CONDITIONS == claims.CONDITIONS == report.CONDITIONS == tuple(CONDITIONS)
 
 
 def test_stopping_distance_one_definition() -> None:

@@ -1,4 +1,4 @@
-"""The figures of `nctf analyze`, drawn from the data its parts computed (tools/analyze.py):
+"""The figures of `nctf analyze`, drawn from the data its parts computed (controller/study/analysis_data.py):
 the stability chart, Fig. 4c, Figs. 4a/4b and the linear-vs-simulation ring-down."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def step_responses(out: Path, design, pddo: dict) -> None:
     """Unit step responses of the linear loops (T(z)), default and mass x2."""
     import control
 
-    from tools.analyze import make_loop
+    from controller.study.analysis_data import make_loop
     t = np.arange(0.0, 1.0, 400e-6)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, cond in zip(axes, ("default", "mass_x2")):

@@ -18,7 +18,9 @@ from pathlib import Path
 
 from config import directory as bundled_config_dir
 from tools import analyze
-from tools import report as xr   # the experiment tables, claims and figure helpers
+from controller.study import analysis_data
+from controller.study import claims as C
+from tools import report as xr   # the experiment tables and figure helpers
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = REPO / "docs" / "results"
@@ -76,7 +78,7 @@ def identified_plant(design_path: Path) -> dict:
 
 # -- sections --------------------------------------------------------------------------------------
 def section_summary(results: dict, record_s: dict, poles: list[dict], agr: list[dict]) -> list[str]:
-    verdicts = [(cid, text, v) for cid, text, v, _ in xr.evaluate_claims(results, record_s)]
+    verdicts = [(cid, text, v) for cid, text, v, _ in C.evaluate_claims(results, record_s)]
     by = {(r["label"], r["condition"]): r for r in poles}
     ag = [r for r in agr if r["runs"]["1um frictionless"]["measured"] is not None and r["predicted"] is not None]
     ok = sum(1 for r in ag if _agrees_row(r))
@@ -100,7 +102,7 @@ def section_summary(results: dict, record_s: dict, poles: list[dict], agr: list[
 
 
 def _agrees_row(r: dict) -> bool:
-    return bool(analyze.agrees(r["predicted"], r["runs"]["1um frictionless"]["measured"]))
+    return bool(analysis_data.agrees(r["predicted"], r["runs"]["1um frictionless"]["measured"]))
 
 
 def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
@@ -118,7 +120,7 @@ def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
              _g(ident.get("alpha"), ".4f")],
             ["maximum friction force Ffmax, N", "0.35", f"{_g(st.coulomb_n)} (Coulomb), {_g(st.static_n)} (static)",
              _g(ident["friction_accel"] * st.mass_kg, ".3f") if ident else "-"]]
-    lines += xr._md_table(["parameter", "paper", "emulated stage", "identified by the design procedure"], rows)
+    lines += xr.md_table(["parameter", "paper", "emulated stage", "identified by the design procedure"], rows)
     err = lambda a, b: abs(a / b - 1.0) * 100.0  # noqa: E731
     ident_s = (f"the identification recovers K within {err(ident['k'], k_nom):.2f} %, alpha within "
                f"{err(ident['alpha'], st.viscous_n_s_per_m / st.mass_kg):.2f} % and the Coulomb level within "
@@ -143,7 +145,7 @@ def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
                  [name.upper(), "Kd", _g(pk["kd"]), f"{p.kd_a_s_per_m:.1f} A s/m (= {p.kd_a_s_per_m / SI_PER_PAPER_UNIT:.3f})"],
                  [name.upper(), "observer poles", "-0.1, -0.11 (ambiguous)",
                   f"-10, -11 rad/s (bandwidth {p.observer_bandwidth_rad_per_s:.2f} rad/s)"]]
-    lines += xr._md_table(["controller", "parameter", "paper", "ours"], rows)
+    lines += xr.md_table(["controller", "parameter", "paper", "ours"], rows)
     lines += [f"Difference: Kp and Ki come from the identified K = {design.gain_m_per_s2_per_a:.4f} (zeta = "
               f"{design.zeta:g}, wn = {design.wn_rad_per_s:g} rad/s), so they differ from the conversion of the "
               "paper's numbers by the identification error only (< 0.1 %). lambda = 1/(3 beta) = 3.03 ms against the "
@@ -196,7 +198,7 @@ def section_stability(stab: dict, poles: list[dict], figdir: Path, an_dir: Path)
         rows.append([key, "yes" if v["stable_at_design"] else "**NO**", _g(v["min_zeta_at_design_wn_t"], ".3f"),
                      _g(v["max_wn_t_at_design_zeta"], ".4f")])
     lines += ["The boundary through the design point (bisection on the pole radius):", ""]
-    lines += xr._md_table(["beta T, law", "design point stable", f"least stable zeta at wn T = {d['wn_t']:.4f}",
+    lines += xr.md_table(["beta T, law", "design point stable", f"least stable zeta at wn T = {d['wn_t']:.4f}",
                            f"largest stable wn T at zeta = {d['zeta']:g}"], rows)
     lines += ["Closed-loop poles, bandwidth and margins of every controller and condition (all poles in "
               "`analysis/poles.md`, data in `analysis/poles.json`):", ""]
@@ -206,7 +208,7 @@ def section_stability(stab: dict, poles: list[dict], figdir: Path, an_dir: Path)
                      f"{r['min_damping']:.3f}", analyze.dominant_text(r),
                      _g(r["bandwidth_rad_per_s"], ".1f"), _g(r["peak_gain_db"], "+.1f"),
                      _g(r["phase_margin_deg"], ".1f")])
-    lines += xr._md_table(["law", "condition", "stable", "max abs(z)", "least zeta", "dominant pair wn rad/s, zeta",
+    lines += xr.md_table(["law", "condition", "stable", "max abs(z)", "least zeta", "dominant pair wn rad/s, zeta",
                            "-3 dB bandwidth rad/s", "peak abs(T) dB", "PM deg"], rows)
     _fig(lines, "Step responses of the linear loops", _copy_figure(an_dir / "step-responses.png", figdir))
     return lines
@@ -270,7 +272,7 @@ def section_fig4(dist: dict, phase: dict, stab_boundary: dict, figdir: Path, an_
     rows = [[f"{c['wn_rad_per_s']:g}", f"{c['cm_peak_db']:.1f}", f"{c['ar_cm_peak_db']:.1f}",
              _g(c["ar_cm_not_above_cm_below_ratio"], ".2f"), f"{c['ar_cm_excess_max_db']:+.2f} at {c['ar_cm_excess_at_ratio']:.2f}"]
             for c in dist["cases"].values()]
-    lines += xr._md_table(["wn, rad/s", "CM peak, dB re 1 m/N", "AR-CM peak, dB", "AR-CM <= CM for w/wn below",
+    lines += xr.md_table(["wn, rad/s", "CM peak, dB re 1 m/N", "AR-CM peak, dB", "AR-CM <= CM for w/wn below",
                            "largest AR-CM excess, dB at w/wn"], rows)
     lines += ["Difference: the paper says AR-CM is \"the same or smaller\" than CM up to w/wn = 10 (with wn = 25 "
               "rad/s, its caption); ours is smaller up to w/wn of about 3-5 and then larger by under 1 dB up to 10, "
@@ -323,23 +325,23 @@ def section_experiments(results: dict, paper: dict | None, results_dir: Path, fi
              "Each cell: ours (paper). The paper prints no positioning table for the default condition.", ""]
     lines += xr.positioning_tables(results, paper)
     lines += position_differences(results, paper, agr)
-    for cond in xr.CONDITIONS:
-        for inp in xr.STEPS:
-            _fig(lines, f"Step responses, {xr._tag(cond, inp)} (Figs. 5/6)",
+    for cond in C.CONDITIONS:
+        for inp in C.STEPS:
+            _fig(lines, f"Step responses, {C.tag(cond, inp)} (Figs. 5/6)",
                  _copy_figure(results_dir / "figures" / f"step-{cond}-{inp}.png", figdir, f"results-step-{cond}-{inp}.png"))
     lines += ["## Tables 5-7: tracking (section 4.2)", ""]
     lines += xr.tracking_tables(results, paper)
     lines += tracking_differences(results, paper)
-    for cond in xr.CONDITIONS:
-        for inp in xr.SINES:
-            _fig(lines, f"Tracking error, {xr._tag(cond, inp)} (Figs. 7/8)",
+    for cond in C.CONDITIONS:
+        for inp in C.SINES:
+            _fig(lines, f"Tracking error, {C.tag(cond, inp)} (Figs. 7/8)",
                  _copy_figure(results_dir / "figures" / f"tracking-{cond}-{inp}.png", figdir,
                               f"results-tracking-{cond}-{inp}.png"))
     lines += section_moves(REPO / "docs" / "benchmarks" / "tracking.json")
     lines += ["## The paper's claims, checked", "",
               "On our means over the reps. A claim over several conditions or inputs is **partly** when it holds "
               "in some of them only.", ""]
-    for cid, text, verdict, why in xr.evaluate_claims(results, record_s):
+    for cid, text, verdict, why in C.evaluate_claims(results, record_s):
         lines.append(f"- **{cid}** {text}: **{verdict}**. {why}")
     return lines + [""]
 
@@ -370,8 +372,8 @@ def _ratio_range(results, paper, exp, cond, inputs, ctrls, metric, pkey, scale=1
     rs = []
     for inp in inputs:
         for c in ctrls:
-            ours = xr.mean(results, exp, cond, inp, c, metric)
-            theirs = xr._paper(paper, exp, cond, inp, c, pkey)
+            ours = C.mean(results, exp, cond, inp, c, metric)
+            theirs = C.paper_value(paper, exp, cond, inp, c, pkey)
             if ours is not None and theirs:
                 rs.append(ours * scale / theirs)
     return (min(rs), max(rs)) if rs else None
@@ -381,17 +383,17 @@ def position_differences(results: dict, paper: dict | None, agr: list[dict]) -> 
     if paper is None:
         return ["(No paper values: no differences to state.)", ""]
     cm2_off = next(r for r in agr if r["label"] == "cm" and r["condition"] == "mass_x2")["runs"]["1mm frictionless"]
-    m = lambda cond, inp, c, k: xr._m(results, "positioning", cond, inp, c, k)  # noqa: E731
+    m = lambda cond, inp, c, k: C.mean_nan(results, "positioning", cond, inp, c, k)  # noqa: E731
     nctf = ("ar-cm", "cm")
-    r_tr = _ratio_range(results, paper, "positioning", "mass_x2", xr.STEPS, ("ar-cm",), "tr_s", "tr")
-    r_tf = _ratio_range(results, paper, "positioning", "friction_x4", xr.STEPS, ("ar-cm",), "tr_s", "tr")
-    os_ar = [(m(c, i, "ar-cm", "os_pct"), c, i) for c in ("mass_x2", "friction_x4") for i in xr.STEPS]
-    os_ar_paper = max(xr._paper(paper, "positioning", c, i, "ar-cm", "os") or 0.0 for _, c, i in os_ar)
+    r_tr = _ratio_range(results, paper, "positioning", "mass_x2", C.STEPS, ("ar-cm",), "tr_s", "tr")
+    r_tf = _ratio_range(results, paper, "positioning", "friction_x4", C.STEPS, ("ar-cm",), "tr_s", "tr")
+    os_ar = [(m(c, i, "ar-cm", "os_pct"), c, i) for c in ("mass_x2", "friction_x4") for i in C.STEPS]
+    os_ar_paper = max(C.paper_value(paper, "positioning", c, i, "ar-cm", "os") or 0.0 for _, c, i in os_ar)
     worst = max(os_ar)
-    pb = [xr._paper(paper, "positioning", c, i, "pddo-b", "os") for c in ("mass_x2", "friction_x4") for i in xr.STEPS]
-    ts_r = [m(c, i, k, "ts_s") / xr._paper(paper, "positioning", c, i, k, "ts")
-            for c in ("mass_x2", "friction_x4") for i in xr.STEPS for k in nctf
-            if xr._paper(paper, "positioning", c, i, k, "ts")]
+    pb = [C.paper_value(paper, "positioning", c, i, "pddo-b", "os") for c in ("mass_x2", "friction_x4") for i in C.STEPS]
+    ts_r = [m(c, i, k, "ts_s") / C.paper_value(paper, "positioning", c, i, k, "ts")
+            for c in ("mass_x2", "friction_x4") for i in C.STEPS for k in nctf
+            if C.paper_value(paper, "positioning", c, i, k, "ts")]
     lines = ["Differences, sentence by sentence:", "",
              f"- **Rise time**: our AR-CM rise times are {r_tr[0]:.1f}-{r_tr[1]:.1f}x the paper's at mass x2 "
              f"and {r_tf[0]:.1f}-{r_tf[1]:.1f}x under friction x4: the NCT measured on our 0.35 N Coulomb stage is "
@@ -403,7 +405,7 @@ def position_differences(results: dict, paper: dict | None, agr: list[dict]) -> 
              "The linear analysis says this CM loop is unstable, and without friction the simulated loop does fall "
              f"into a {cm2_off['last_1s']['max_abs_e_m'] * 1e6:.0f} um limit cycle, but its overshoot stays at "
              f"{cm2_off['overshoot_pct']:.1f} % (section \"The linear analysis against the nonlinear simulation\").",
-             f"- **AR-CM overshoot**: at most {worst[0]:.2g} % ({xr._tag(worst[1], worst[2])}) against the paper's at "
+             f"- **AR-CM overshoot**: at most {worst[0]:.2g} % ({C.tag(worst[1], worst[2])}) against the paper's at "
              f"most {os_ar_paper:.2g} %: " + ("the same." if worst[0] <= max(1.0, 1.5 * os_ar_paper) else "larger."),
              f"- **PDDO-B overshoot**: {m('mass_x2', 'step_1mm', 'pddo-b', 'os_pct'):.0f} / "
              f"{m('mass_x2', 'step_5mm', 'pddo-b', 'os_pct'):.0f} % at mass x2 and "
@@ -421,7 +423,7 @@ def position_differences(results: dict, paper: dict | None, agr: list[dict]) -> 
              "structural modes (`docs/emulated-stage.md`, \"Left out\"), so everything settles better.",
              "- **Accuracy** (residual |e| over the last 0.2 s): 3-5 nm for the NCTF laws; the paper claims about "
              "10 nm but prints no numbers.", ""]
-    if xr.mean(results, "positioning", "default", "step_1mm", "ar-cm+ff", "os_pct") is not None:
+    if C.mean(results, "positioning", "default", "step_1mm", "ar-cm+ff", "os_pct") is not None:
         lines += ["- **AR-CM+FF, PDDO-B+FF** (the * columns) (beyond the paper, no paper values): for a step the reference's "
                   "velocity and acceleration are zero, so the feedforward is exactly zero and these columns equal "
                   "AR-CM's and PDDO-B's. Moves, where it matters, are in `docs/benchmarks.md` (`nctf bench tracking`).",
@@ -433,14 +435,14 @@ def tracking_differences(results: dict, paper: dict | None) -> list[str]:
     if paper is None:
         return ["(No paper values: no differences to state.)", ""]
     lines = ["Differences, sentence by sentence:", ""]
-    for cond in xr.CONDITIONS:
-        r = _ratio_range(results, paper, "tracking", cond, xr.SINES, ("ar-cm", "cm"), "max_err_m", "max_err", 1e6)
-        rp = _ratio_range(results, paper, "tracking", cond, xr.SINES, ("pddo-a", "pddo-b"), "max_err_m", "max_err", 1e6)
+    for cond in C.CONDITIONS:
+        r = _ratio_range(results, paper, "tracking", cond, C.SINES, ("ar-cm", "cm"), "max_err_m", "max_err", 1e6)
+        rp = _ratio_range(results, paper, "tracking", cond, C.SINES, ("pddo-a", "pddo-b"), "max_err_m", "max_err", 1e6)
         if r and rp:
-            lines.append(f"- **{xr.COND_LABEL[cond]}**: our maximum tracking errors are {r[0]:.1f}-{r[1]:.1f}x the "
+            lines.append(f"- **{C.COND_LABEL[cond]}**: our maximum tracking errors are {r[0]:.1f}-{r[1]:.1f}x the "
                          f"paper's for the NCTF laws and {rp[0]:.1f}-{rp[1]:.1f}x for PDDO; the order of the laws "
                          "is mostly the paper's (see the claims).")
-    cm2 = xr._m(results, "tracking", "mass_x2", "sine_1mm_0p5hz", "cm", "max_err_m") * 1e6
+    cm2 = C.mean_nan(results, "tracking", "mass_x2", "sine_1mm_0p5hz", "cm", "max_err_m") * 1e6
     lines += ["- **Why larger**: the largest errors come just after the velocity reversals (0.03-0.1 periods "
               "after, where the contact sticks and breaks away); our calibrated contact (Coulomb 0.35 N with pre-sliding over 3.5 um) holds the table longer than the "
               "paper's did. A softer contact brings them towards the paper's but breaks the positioning findings "
@@ -450,12 +452,12 @@ def tracking_differences(results: dict, paper: dict | None) -> list[str]:
               "loop falls into without friction damping (section \"The linear analysis against the nonlinear "
               "simulation\": 49 rad/s); while the table slides, the pre-sliding damping that stops it in "
               "positioning is absent.", ""]
-    if xr.mean(results, "tracking", "default", "sine_1mm_0p5hz", "ar-cm+ff", "e_rms_m") is not None:
-        m = lambda c, i, k: xr._m(results, "tracking", c, i, k, "e_rms_m") * 1e6  # noqa: E731
+    if C.mean(results, "tracking", "default", "sine_1mm_0p5hz", "ar-cm+ff", "e_rms_m") is not None:
+        m = lambda c, i, k: C.mean_nan(results, "tracking", c, i, k, "e_rms_m") * 1e6  # noqa: E731
         lines += ["- **AR-CM+FF** (the * rows) (beyond the paper: the feedforward of the reference with the friction "
                   "identified from the design's open-loop record): e_rms "
-                  + ", ".join(f"{xr.COND_LABEL[c]} {m(c, 'sine_1mm_0p5hz', 'ar-cm+ff'):.3g} um (AR-CM "
-                              f"{m(c, 'sine_1mm_0p5hz', 'ar-cm'):.3g})" for c in xr.CONDITIONS)
+                  + ", ".join(f"{C.COND_LABEL[c]} {m(c, 'sine_1mm_0p5hz', 'ar-cm+ff'):.3g} um (AR-CM "
+                              f"{m(c, 'sine_1mm_0p5hz', 'ar-cm'):.3g})" for c in C.CONDITIONS)
                   + " at 1 mm / 0.5 Hz. At the default condition it is below the paper's own AR-CM figures; the "
                     "friction model is the emulated stage's own model structure (LuGre), fitted, so on the real "
                     "stage the gain will be smaller. Under friction x4 most of the error stays: the feedforward "
@@ -522,7 +524,7 @@ def _shown(path: Path | None) -> str:
     p = Path(path).resolve()
     if p.is_relative_to(REPO):
         return str(p.relative_to(REPO))
-    return xr._shown_path(path)
+    return xr.shown_path(path)
 
 
 def _slug(text: str) -> str:
@@ -549,7 +551,7 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"nctf report: {an_dir} lacks {', '.join(missing)}; run `nctf analyze --out {an_dir}`", file=sys.stderr)
         return 2
-    paper_path = args.paper if args.paper is not None else xr.find_paper_toml()
+    paper_path = args.paper if args.paper is not None else C.find_paper_toml()
     invoked = len(sys.argv) > 2 and sys.argv[1] == "report"
     command = "nctf report " + " ".join(sys.argv[2:]) if invoked else f"nctf report --out {args.out}"
     path = write(args.out, results_dir, an_dir, args.design or DEFAULT_DESIGN, paper_path, command)

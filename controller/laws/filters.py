@@ -1,7 +1,7 @@
 """Small discrete filters used by the control laws, evaluated once per 400 us tick.
 
 FilteredDerivative is the D(z) of eq. 3 (backward difference with a first-order
-filter); Biquad with the two Tustin constructors gives the second-order Q(z) and
+filter; filtered_derivative_series: the same over a recorded array); Biquad with the two Tustin constructors gives the second-order Q(z) and
 Q(z)*s^2 of the PDDO disturbance observer (docs/control-laws.md "PDDO").
 """
 
@@ -45,6 +45,15 @@ class FilteredDerivative:
         self._v_prev = v
         self._y_prev = y
         return y
+
+
+def filtered_derivative_series(v, period_s: float, td_s: float):
+    """The same D(z) over a whole recorded series (numpy array in, array out), started
+    at rest at v[0], for analysis and figures; not tick-safe (scipy.signal.lfilter)."""
+    import numpy as np
+    from scipy.signal import lfilter
+    dv = np.diff(v, prepend=v[0])
+    return lfilter([1.0], [period_s + td_s, -td_s], dv)
 
 
 class Biquad:

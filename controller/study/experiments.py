@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.laws.base import LAW_NAMES
 from controller.laws.design_data import NctfDesign
 from controller.laws.feedforward import Feedforward, FeedforwardDesign
 from controller.laws.registry import make_law
@@ -23,6 +24,11 @@ from sim_backend.params import StageParams
 
 #: the suffix of a controller name that switches the feedforward on ("ar-cm+ff")
 FF_SUFFIX = "+ff"
+#: the paper's four controllers, then two beyond the paper (feedforward from the reference,
+#: controller.laws.feedforward); reports mark those
+PAPER_CONTROLLERS = LAW_NAMES
+FF_CONTROLLERS = ("ar-cm" + FF_SUFFIX, "pddo-b" + FF_SUFFIX)
+CONTROLLERS = PAPER_CONTROLLERS + FF_CONTROLLERS
 
 
 def split_controller(name: str) -> tuple[str, bool]:
