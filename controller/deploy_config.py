@@ -5,7 +5,9 @@ batch size and logging. Built on hal.config: an unknown key, a wrong type or an
 out-of-range value fails at start-up naming the file and the key.
 
 Relative paths in a deployment file (design, controllers, hw_file) are resolved
-against the directory of that file.
+against the directory of that file. Also here: the check that an unauthenticated
+service binds loopback only (`check_endpoints`), and the deployment's axis
+(`build_axis`), which the service and `nctf design` build the same way.
 """
 
 from __future__ import annotations
@@ -14,13 +16,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import ipaddress
+
 from config import resolve as resolve_config
+from controller.loop.supervisor import Limits
 from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
+from hal.interfaces import Axis
 from sim_backend.params import StageParams
-
-from controller.loop.supervisor import Limits
 
 
 @dataclass(frozen=True)
@@ -179,7 +183,6 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
     if au.server_key:
         out = _replace(out, auth=_replace(au, server_key=str(out.resolve(au.server_key)),
                                           clients=str(out.resolve(au.clients))))
-    from controller.service.auth import check_endpoints
     check_endpoints({"command": out.zmq.command, "telemetry": out.zmq.telemetry}, bool(au.server_key), where)
     if "hw" in data and out.loop.hw_file:
         raise ConfigError(f"{where}: give the [hw] table inline or [loop] hw_file, not both")
@@ -211,3 +214,46 @@ def load(path: str | Path) -> DeployConfig:
     """`path` is a file, or the name of a bundled config ("sim", config.resolve)."""
     path = resolve_config(path, missing_ok=True)
     return from_mapping(cfg.read_toml(path), str(path), str(path.parent))
+
+
+# -- endpoints: loopback or authenticated (docs/deploy.md, "Network access") ----------------------------------------------------------------------------------
+def is_local_endpoint(endpoint: str) -> bool:
+    """True for ipc://, inproc:// and tcp:// on a loopback address or `lo`."""
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return True
+    if not endpoint.startswith("tcp://"):
+        return False                                   # pgm, udp, ws, ...: never local
+    hostport = endpoint[len("tcp://"):]
+    if ";" in hostport:                                # source;destination: judge the bound side
+        hostport = hostport.split(";", 1)[1]
+    host = hostport.rsplit(":", 1)[0]
+    host = host.strip("[]")
+    if host in ("localhost", "lo"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False                                   # "*", an interface name, a host name
+
+
+def check_endpoints(endpoints: dict[str, str], keyed: bool, where: str) -> None:
+    """ConfigError naming the endpoint unless it is local or the service has keys."""
+    if keyed:
+        return
+    for key, ep in endpoints.items():
+        if not is_local_endpoint(ep):
+            raise ConfigError(
+                f"{where}: [zmq] {key} = {ep!r} is not a loopback address, and the service has no keys: "
+                f"a non-loopback address is served only with CURVE authentication. Add to the config\n"
+                f"    [auth]\n    server_key = \"keys/server.key_secret\"   # nctf keys new server --dir keys\n"
+                f"    clients = \"keys/clients.toml\"        # allow-list: [clients.NAME] role, public_key\n"
+                f"or bind tcp://127.0.0.1:PORT (docs/deploy.md, \"Network access\")")
+
+
+# -- the deployment's axis -----------------------------------------------------------------------
+def build_axis(cfg: DeployConfig) -> Axis:
+    """The deployment's axis, configured by its [stage] (sim) or [hw] table."""
+    from hal.registry import make_axis
+    if cfg.loop.backend == "sim":
+        return make_axis("sim", cfg.stage_table, seed=cfg.loop.seed)
+    return make_axis("hw", cfg.hw_table, where=f"{cfg.hw_path} [hw]")

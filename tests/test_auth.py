@@ -26,6 +26,7 @@ import zmq.auth
 
 from controller.service import auth as A
 from controller import deploy_config
+from controller.deploy_config import is_local_endpoint
 from controller.service import protocol as P
 from controller.service.client import Client, CurveKeys, Message, ServiceError, ServiceTimeout, concat
 from controller.loop.trajectory import Move, Pva, Sine, Stop, stop_deceleration
@@ -49,7 +50,7 @@ except ImportError:  # pragma: no cover
     ("tcp://10.0.0.1;127.0.0.1:5555", True), ("ws://127.0.0.1:80", False), ("pgm://eth0;239.1.1.1:5555", False),
 ])
 def test_which_endpoints_are_local(ep, local):
-    assert A.is_local_endpoint(ep) is local
+    assert is_local_endpoint(ep) is local
 
 
 def test_a_non_loopback_bind_without_keys_is_refused_saying_what_to_add(tmp_path):

@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.service.launcher import serve
     from hal.errors import NctfError
 
-    from controller.service.auth import check_endpoints
+    from controller.deploy_config import check_endpoints
     try:
         cfg = deploy_config.load(args.config)  # fail here, naming file and key, before any process starts
         check_endpoints({"command": args.command or cfg.zmq.command, "telemetry": args.telemetry or cfg.zmq.telemetry},

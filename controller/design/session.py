@@ -78,7 +78,7 @@ def on_deployment(dep: Any, pulse: Pulse, choices: Choices, source: str, *, stag
     built as the service builds it, under the real-time clock at its period and with its
     supervisor limits; then II-IV. `stage` gives the nominal plant for sizing the pulse
     (default: the deployment's [stage], Table 1 on hardware)."""
-    from controller.service.build import build_axis
+    from controller.deploy_config import build_axis
     dep_backend = dep.loop.backend
     if backend not in (None, dep_backend):
         raise DesignError(f"--backend {backend} contradicts {dep.path} [loop] backend = {dep_backend!r}")

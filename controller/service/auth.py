@@ -3,7 +3,7 @@ docs/protocol.md, "Roles and control"). Used by the front-end only: the core tal
 nobody but the front-end.
 
 - **Loopback or authenticated.** Without `[auth] server_key` the front-end binds only
-  loopback addresses and ipc paths (`check_endpoints`); every client is the principal
+  loopback addresses and ipc paths (controller.deploy_config.check_endpoints); every client is the principal
   `local` with the role `[auth] local_role`. With it, every client-facing socket is a
   CURVE server (ZMTP CURVE, RFC 26) whose handshakes are decided by ZAP (RFC 27, pyzmq's
   `ThreadAuthenticator`) against the allow-list: an unknown or revoked key gets no
@@ -24,7 +24,6 @@ nobody but the front-end.
 
 from __future__ import annotations
 
-import ipaddress
 import os
 import stat
 import tomllib
@@ -52,40 +51,6 @@ ANYONE = QUERIES | {"estop"}                     # estop: every authenticated cl
 ROLE_COMMANDS = {OBSERVER: ANYONE, OPERATOR: None}
 #: commands that need control when control is enforced (everything but queries, estop, control)
 NEEDS_CONTROL_EXCEPT = ANYONE | CONTROL
-
-
-# -- endpoints ----------------------------------------------------------------------------------
-def is_local_endpoint(endpoint: str) -> bool:
-    """True for ipc://, inproc:// and tcp:// on a loopback address or `lo`."""
-    if endpoint.startswith(("ipc://", "inproc://")):
-        return True
-    if not endpoint.startswith("tcp://"):
-        return False                                   # pgm, udp, ws, ...: never local
-    hostport = endpoint[len("tcp://"):]
-    if ";" in hostport:                                # source;destination: judge the bound side
-        hostport = hostport.split(";", 1)[1]
-    host = hostport.rsplit(":", 1)[0]
-    host = host.strip("[]")
-    if host in ("localhost", "lo"):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False                                   # "*", an interface name, a host name
-
-
-def check_endpoints(endpoints: dict[str, str], keyed: bool, where: str) -> None:
-    """ConfigError naming the endpoint unless it is local or the service has keys."""
-    if keyed:
-        return
-    for key, ep in endpoints.items():
-        if not is_local_endpoint(ep):
-            raise ConfigError(
-                f"{where}: [zmq] {key} = {ep!r} is not a loopback address, and the service has no keys: "
-                f"a non-loopback address is served only with CURVE authentication. Add to the config\n"
-                f"    [auth]\n    server_key = \"keys/server.key_secret\"   # nctf keys new server --dir keys\n"
-                f"    clients = \"keys/clients.toml\"        # allow-list: [clients.NAME] role, public_key\n"
-                f"or bind tcp://127.0.0.1:PORT (docs/deploy.md, \"Network access\")")
 
 
 # -- keys ---------------------------------------------------------------------------------------

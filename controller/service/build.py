@@ -1,6 +1,7 @@
 """What the core and the front-end both build from a deployment config before the loop
 starts: the laws, the feedforward with the acceptance check on the same identified
-plant, the axis, and the ranges that out_of_range is judged against."""
+plant, and the ranges that out_of_range is judged against (the axis:
+controller.deploy_config.build_axis)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ from typing import Any
 from controller.deploy_config import DeployConfig
 from controller.service import protocol as P
 from hal.errors import HalError
-from hal.interfaces import Axis
 
 
 def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
@@ -56,14 +56,6 @@ def build_feedforward(cfg: DeployConfig, log: Any):
     ff = Feedforward(ffd, cfg.loop.period_s) if ffd is not None else None
     log.info("feedforward", available=ff is not None, enabled=bool(cfg.loop.feedforward), check=feas.source)
     return ff, feas
-
-
-def build_axis(cfg: DeployConfig) -> Axis:
-    """The deployment's axis, configured by its [stage] (sim) or [hw] table."""
-    from hal.registry import make_axis
-    if cfg.loop.backend == "sim":
-        return make_axis("sim", cfg.stage_table, seed=cfg.loop.seed)
-    return make_axis("hw", cfg.hw_table, where=f"{cfg.hw_path} [hw]")
 
 
 def ranges_of(cfg: DeployConfig) -> P.Ranges:

@@ -27,7 +27,8 @@ import numpy as np
 
 from controller.service import logs
 from controller.service import protocol as P
-from controller.service.build import build_axis, build_feedforward, build_laws, ranges_of
+from controller.deploy_config import build_axis
+from controller.service.build import build_feedforward, build_laws, ranges_of
 from controller.service.channel import K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
 from controller.loop.tick import ControlLoop

@@ -512,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
                             telemetry=args.telemetry or cfg.zmq.telemetry)
     cfg = dataclasses.replace(cfg, zmq=z)
     try:
-        A.check_endpoints({"command": z.command, "telemetry": z.telemetry}, bool(cfg.auth.server_key), args.config)
+        deploy_config.check_endpoints({"command": z.command, "telemetry": z.telemetry}, bool(cfg.auth.server_key), args.config)
     except Exception as exc:  # noqa: BLE001 - ConfigError: the message says what to add
         print(f"nctf serve: {exc}", file=sys.stderr)
         return 2
