@@ -149,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
 CAUSE_CASES = (("friction_x4", "move_10mm_50mmps", "ar-cm"), ("mass_x2", "move_2mm_10mmps", "pddo-b"),
                ("mass_x2", "move_2mm_5mmps", "pddo-b"), ("mass_x2", "move_10mm_50mmps", "pddo-b"))
 VARIANTS = ("off", "nominal", "no friction term", "condition's viscous", "condition's Coulomb+static",
-            "condition's plant", "frictionless stage: off", "frictionless stage: nominal")
+            "condition's plant", "frictionless stage: off", "frictionless stage: nominal",
+            "stage Coulomb x0.5: off", "stage Coulomb x1.5: off")
 
 
 def condition_feedforward(ffd, stage) -> object:
@@ -190,13 +191,64 @@ def _cause(job: tuple[str, str, str, str]) -> dict:
         stage = dataclasses.replace(stage, coulomb_scale=0.0)
         ffd = dataclasses.replace(ffd, coulomb_m_per_s2=0.0, static_m_per_s2=0.0)
         ctrl = law if variant.endswith("off") else ctrl
+    elif variant.startswith("stage Coulomb x"):
+        # the law alone on a stage whose Coulomb and static friction differ from the condition's:
+        # how much of its t_s is the friction's doing (the feedforward is not involved)
+        scale = float(variant.split()[2][1:-1])     # "stage Coulomb x0.5: off" -> 0.5
+        stage = dataclasses.replace(stage, coulomb_scale=stage.coulomb_scale * scale)
+        ctrl = law
     tr = simulate(ctrl, stage, _W["design"], _W["pddo"], inp, seed=1000, feedforward=ffd)
     m = step_metrics(tr["t"], tr["xr"], tr["x"], 0.0, 0.0, inp.height_m)
     # where the stage sits 0.2 s after the reference has stopped (trapezoid: h/v + v/a)
     t_end_s = inp.height_m / inp.v_max_m_per_s + inp.v_max_m_per_s / inp.a_max_m_per_s2
     e_after = tr["e"][int(np.searchsorted(tr["t"], t_end_s + 0.2))]
-    return {"job": job, "max_err_m": float(np.max(np.abs(tr["e"]))), "os_pct": m["os_pct"], "ts_s": m["ts_s"],
-            "e_after_m": float(e_after)}
+    out = {"job": job, "max_err_m": float(np.max(np.abs(tr["e"]))), "os_pct": m["os_pct"], "ts_s": m["ts_s"],
+           "e_after_m": float(e_after)}
+    if law == "pddo-b" and variant in ("off", "nominal", "frictionless stage: off", "frictionless stage: nominal"):
+        out["dob"] = dob_parts(tr, _W["pddo"][law], stage, t_end_s)
+    if law == "ar-cm" and variant == "nominal":
+        out["bound"] = settling_bound(tr, stage, _W["design"], ffd, inp, t_end_s)
+    return out
+
+
+def dob_parts(tr: dict, params, stage, t_end_s: float) -> tuple[float, float]:
+    """PDDO's d_hat split after the stop: the part the observer's nominal mass leaves,
+    -((M - Mn)/Kfn) Q s^2 {x}, a function of the measured motion alone (the same with
+    and without feedforward), and the rest (friction and viscous force against the
+    feedforward's model), each at its peak after the stop [A] (signed)."""
+    from controller.laws.filters import tustin_lowpass2_s2
+    period = float(tr["t"][1] - tr["t"][0])
+    q = tustin_lowpass2_s2(params.observer_bandwidth_rad_per_s, params.observer_damping, period)
+    q.reset(float(tr["x"][0]))
+    dm = (stage.m_eff_kg - params.nominal_mass_kg) / params.nominal_force_constant_n_per_a
+    inertia = -dm * np.array([q.step(float(x)) for x in tr["x"]])
+    rest = tr["u_p2"] - inertia
+    after = tr["t"] >= t_end_s
+    pick = lambda a: float(a[after][np.argmax(np.abs(a[after]))])  # noqa: E731
+    return pick(inertia), pick(rest)
+
+
+def settling_bound(tr: dict, stage, design, ffd, inp: Input, t_end_s: float, band_m: float = 100e-9) -> dict:
+    """AR-CM under friction x4 with the nominal feedforward: a lower bound of t_s from
+    the loop's structure. The viscous force the model misses, (cn - alpha_n M) v, falls
+    in the deceleration as a ramp of (cn - alpha_n M) a / Kf [A/s], which the PI on
+    u_p = e' + beta e follows with the lag e_lag = ramp / (Ki beta); the table stops
+    there, in pre-sliding, and comes back at the law's linear rate against the
+    bristle, tau = (k_b + Kf Kp beta) / (Kf Ki beta), k_b the bristle's unloading
+    stiffness (read from the trace: current change x Kf / travel). So
+    t_s >= t_stop + tau ln(e_lag / band)."""
+    kf = stage.force_constant_n_per_a
+    dcn = stage.cn_eff_n_s_per_m - ffd.alpha_1_per_s * kf / ffd.gain_m_per_s2_per_a
+    ki_beta = design.ki_a_per_m * design.beta_1_per_s
+    e_lag = dcn * inp.a_max_m_per_s2 / kf / ki_beta
+    t, e, i = tr["t"], tr["e"], tr["i"]
+    k0, k1 = int(np.searchsorted(t, t_end_s + 0.01)), int(np.searchsorted(t, t_end_s + 0.25))
+    k_b = abs((i[k0] - i[k1]) * kf / (e[k1] - e[k0]))
+    tau = (k_b + kf * design.kp_a_s_per_m * design.beta_1_per_s) / (kf * ki_beta)
+    e_stop = float(-np.min(e[(t > t_end_s - 0.05) & (t < t_end_s + 0.05)]))
+    return {"e_lag_m": e_lag, "e_stop_m": e_stop, "k_b_n_per_m": k_b, "tau_s": tau,
+            "ts_bound_s": t_end_s + tau * float(np.log(e_lag / band_m)),
+            "tau_measured_s": float(-1.0 / np.polyfit(t[k0:k1], np.log(np.abs(e[k0:k1])), 1)[0])}
 
 
 def causes(jobs: int, design: str) -> list[str]:
@@ -209,4 +261,20 @@ def causes(jobs: int, design: str) -> list[str]:
         c, i, law, v = r["job"]
         lines.append(f"| {c} | {LABEL[i]} | {law.upper()} | {v} | {r['max_err_m'] * 1e6:.3g} | {r['os_pct']:.3f} | "
                      f"{r['ts_s']:.3f} | {r['e_after_m'] * 1e6:.3g} |")
+    lines += ["", "PDDO-B, mass x2: d_hat after the stop, peak of each part, mA: the observer's nominal-mass part "
+              "-((M - Mn)/Kfn) Q s^2{x} (a function of the measured motion) / the rest (friction and viscous force "
+              "against the feedforward's model)", "",
+              "| input | feedforward | nominal-mass part mA | rest mA |", "|---|---|---|---|"]
+    for r in rows:
+        if "dob" in r:
+            c, i, law, v = r["job"]
+            lines.append(f"| {LABEL[i]} | {v} | {r['dob'][0] * 1e3:.1f} | {r['dob'][1] * 1e3:.1f} |")
+    for r in rows:
+        if "bound" in r:
+            b = r["bound"]
+            lines += ["", f"AR-CM, friction x4, {LABEL[r['job'][1]]}, nominal feedforward: ramp lag e_lag = "
+                      f"{b['e_lag_m'] * 1e6:.2f} um (stop measured {b['e_stop_m'] * 1e6:.2f} um past the target), "
+                      f"bristle unloading stiffness {b['k_b_n_per_m']:.3g} N/m, tau = {b['tau_s'] * 1e3:.0f} ms "
+                      f"(measured {b['tau_measured_s'] * 1e3:.0f} ms): t_s >= {b['ts_bound_s']:.3f} s "
+                      f"(law alone {next(x['ts_s'] for x in rows if x['job'][:3] == r['job'][:3] and x['job'][3] == 'off'):.3f} s)"]
     return lines
