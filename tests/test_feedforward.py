@@ -218,6 +218,67 @@ def test_friction_x4_settling_loss_is_the_viscous_model_error_not_the_friction_t
     assert ts_visc < 0.6 * ts_alone                               # the viscous mismatch is the loss ...
     assert abs(ts_fric - ts_nom) < 5e-3                           # ... not the friction term's level
 
+def test_ar_cm_friction_x4_settling_is_bounded_by_the_ramp_lag_and_the_bristle(plant):
+    """Issue 14, target 4, the AR-CM case that stays not met (docs/benchmarks.md): a lower
+    bound of t_s from the loop's structure, checked against the trace. The PI on
+    u_p = e' + beta e follows the falling missing viscous force with the lag
+    e_lag = (dcn a / Kf) / (Ki beta); the table stops there, in pre-sliding, and comes back
+    with tau = (k_b + Kf Kp beta) / (Kf Ki beta), k_b the bristle's unloading stiffness.
+    Neither term is the feedforward's to change without the condition's viscous
+    coefficient (e_lag) or the stage's measured bristle state (k_b), and the bound lies
+    above the law alone's t_s."""
+    from tools.bench_tracking import MOVES, settling_bound
+    design, ffd, pddo = plant
+    st = StageParams(sensor_noise_m=1e-9).with_condition("friction_x4")
+    mv = MOVES["move_10mm_50mmps"]
+    t_end = mv.height_m / mv.v_max_m_per_s + mv.v_max_m_per_s / mv.a_max_m_per_s2
+    tr = simulate("ar-cm+ff", st, design, pddo, mv, seed=1000, feedforward=ffd)
+    alone = simulate("ar-cm", st, design, pddo, mv, seed=1000)
+    ts = step_metrics(tr["t"], tr["xr"], tr["x"], 0.0, 0.0, mv.height_m)["ts_s"]
+    ts_alone = step_metrics(alone["t"], alone["xr"], alone["x"], 0.0, 0.0, mv.height_m)["ts_s"]
+    b = settling_bound(tr, st, design, ffd, mv, t_end)
+    assert 0.8 * b["e_lag_m"] < b["e_stop_m"] < 1.1 * b["e_lag_m"]          # stops at the ramp lag
+    assert 1e5 < b["k_b_n_per_m"] < 2.5e5                                    # sigma0 .. 2 sigma0: pre-sliding
+    assert abs(b["tau_measured_s"] - b["tau_s"]) < 0.25 * b["tau_s"]        # returns at the linear rate
+    assert ts_alone < b["ts_bound_s"] <= ts * 1.01
+
+
+def test_pddo_mass_x2_tail_is_the_observers_and_the_same_with_and_without_feedforward(plant):
+    """Issue 14, target 4, the PDDO-B cases that stay not met (docs/benchmarks.md). After a
+    move at mass x2 the observer still carries -((M - Mn)/Kfn) Q s^2{x}: a function of the
+    measured motion only, so the same with and without the feedforward (the stage makes
+    the same move either way), and on a frictionless stage t_s is the same too. The law
+    alone settles faster on the stage with friction only because its own friction
+    estimate (the Coulomb force it carried in the move, released at the same Q rate)
+    cancels that tail: the sign of the rest of d_hat is opposite to the tail without the
+    feedforward, the same with it (the feedforward has taken the friction over), and the
+    law alone's t_s moves with the Coulomb level while the tail does not."""
+    from tools.bench_tracking import MOVES, dob_parts
+    design, ffd, pddo = plant
+    mv = MOVES["move_2mm_10mmps"]
+    t_end = mv.height_m / mv.v_max_m_per_s + mv.v_max_m_per_s / mv.a_max_m_per_s2
+    st = StageParams(sensor_noise_m=1e-9).with_condition("mass_x2")
+    flat = dataclasses.replace(st, coulomb_scale=0.0)
+    no_fric = dataclasses.replace(ffd, coulomb_m_per_s2=0.0, static_m_per_s2=0.0)
+
+    def run(ctrl, stage, f=ffd):
+        tr = simulate(ctrl, stage, design, pddo, mv, seed=1000, feedforward=f)
+        ts = step_metrics(tr["t"], tr["xr"], tr["x"], 0.0, 0.0, mv.height_m)["ts_s"]
+        return ts, dob_parts(tr, pddo["pddo-b"], stage, t_end)
+
+    ts_off, (tail_off, rest_off) = run("pddo-b", st)
+    ts_ff, (tail_ff, rest_ff) = run("pddo-b+ff", st)
+    ts_flat_off, (tail_flat_off, _) = run("pddo-b", flat)
+    ts_flat_ff, (tail_flat_ff, _) = run("pddo-b+ff", flat, no_fric)
+    for tail in (tail_ff, tail_flat_off, tail_flat_ff):                      # the observer's, not the feedforward's
+        assert tail == pytest.approx(tail_off, rel=0.03) and tail_off > 0.03
+    assert ts_flat_ff == pytest.approx(ts_flat_off, rel=0.03) and ts_flat_off > 0.7
+    assert rest_off < -0.8 * tail_off and rest_ff > 0.8 * tail_off            # cancels / adds to the tail
+    assert ts_off < 0.8 * ts_flat_off < ts_ff
+    ts_half, _ = run("pddo-b", dataclasses.replace(st, coulomb_scale=0.5))
+    assert ts_half > 1.5 * ts_off                                             # the law alone's t_s is friction's
+
+
 def test_tick_with_feedforward_allocates_nothing_that_stays(plant):
     from tests.test_hot_path import build, tick_allocations
     loop = build("ar-cm")
