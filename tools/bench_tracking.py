@@ -5,8 +5,10 @@ of issue 14 (docs/benchmarks.md). Means over `--reps` noise seeds (1000 + rep, a
 `nctf experiment`). Steps are left out: for a step the reference's derivatives are 0
 and the feedforward is exactly 0 (the experiment tables show them).
 `--causes`: the cases where the feedforward settled slower than the law alone, re-run
-with the feedforward's model corrected term by term to the condition's plant, and on a
-frictionless stage (docs/benchmarks.md: which part of the loss is which)."""
+with the feedforward's model corrected term by term to the condition's plant, on a
+frictionless stage and with the stage's Coulomb friction scaled (law alone); PDDO-B's
+d_hat after the stop split into the observer's nominal-mass tail and the rest; AR-CM's
+structural t_s bound (docs/benchmarks.md: which part of the loss is which)."""
 
 from __future__ import annotations
 
