@@ -1,4 +1,4 @@
-"""tools/report.py: tables carry our numbers next to the paper's, each claim check gives
+"""tools/report.py and controller/study/claims.py: tables carry our numbers next to the paper's, each claim check gives
 the right verdict on numbers built to pass and to fail it, the filtered derivative of
 the phase-plane figure is the D(z) of docs/control-laws.md."""
 
