@@ -109,9 +109,23 @@ def test_demo(installed) -> None:
 
 
 def test_report(installed) -> None:
+    """Installed, with no checkout to read: `nctf report` runs the experiment (one rep here)
+    and the analysis itself, and draws Fig. 3a from a new open-loop run."""
     venv, work, env = installed
-    _run([str(venv / "bin" / "nctf"), "report", "--out", "report", "--results", str(ROOT / "docs" / "results"),
-          "--analysis", str(ROOT / "docs" / "analysis")], work, env, 180)
+    _run([str(venv / "bin" / "nctf"), "report", "--out", "report", "--reps", "1", "--jobs", "2"], work, env, 600)
     md = (work / "report" / "report.md").read_text()
     assert "paper values: `controller/data/paper-results.toml`" in md
+    assert "experiment results: `" in md and "1 reps" in md
+    assert (work / "report" / "results" / "results.json").is_file()
+    assert (work / "report" / "analysis" / "poles.json").is_file()
+    assert (work / "report" / "figures" / "design-nct.png").is_file() and "figure not available" not in md
     assert "<table>" in (work / "report" / "report.html").read_text()
+
+
+def test_report_from_given_results(installed) -> None:
+    venv, work, env = installed
+    _run([str(venv / "bin" / "nctf"), "report", "--out", "report2", "--results", str(ROOT / "docs" / "results"),
+          "--analysis", str(ROOT / "docs" / "analysis")], work, env, 180)
+    md = (work / "report2" / "report.md").read_text()
+    assert "paper values: `controller/data/paper-results.toml`" in md
+    assert "<table>" in (work / "report2" / "report.html").read_text()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -36,8 +37,13 @@ SI_PER_PAPER_UNIT = 206.7 / 0.5829      # docs/control-laws.md "Table 2 in SI": 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory (report.md, report.html, figures/)")
-    p.add_argument("--results", type=Path, default=DEFAULT_RESULTS,
-                   help="`nctf experiment` output directory (default: the committed docs/results)")
+    p.add_argument("--results", type=Path, default=None,
+                   help="`nctf experiment` output directory (default: the committed docs/results in a checkout; "
+                        "installed, or with --run-experiment: run the experiment into OUT/results)")
+    p.add_argument("--run-experiment", action="store_true",
+                   help="run `nctf experiment` into OUT/results even where committed results exist")
+    p.add_argument("--reps", type=int, default=None, help="repetitions when the experiment is run (default 5)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes when the experiment is run")
     p.add_argument("--analysis", type=Path, default=None,
                    help="`nctf analyze` output directory (default: run the analysis into OUT/analysis)")
     p.add_argument("--design", type=Path, default=None, help="NCTF design TOML (default: the committed design)")
@@ -154,13 +160,13 @@ def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
     return lines
 
 
-def section_design(design, figdir: Path) -> list[str]:
+def section_design(design, figdir: Path, figure: Path) -> list[str]:
     lines = ["## Fig. 3a: the NCT and the delta-block (section 3.2, steps I-III)", "",
              f"Measured on the emulated stage by `nctf design`: the NCT's line part ends at e_L = "
              f"{design.nct_e_m[1] * 1e6:.2f} um (slope beta = {design.beta_1_per_s:g} 1/s). Difference: the paper "
              "shows the curve without numbers, so only its shape can be compared (a line near the origin, then "
              "the open-loop deceleration curve).", ""]
-    _fig(lines, "NCT and delta-block from the open-loop experiment (Fig. 3a)", _copy_figure(DESIGN_FIGURE, figdir))
+    _fig(lines, "NCT and delta-block from the open-loop experiment (Fig. 3a)", _copy_figure(figure, figdir))
     return lines
 
 
@@ -487,7 +493,7 @@ def write(out: Path, results_dir: Path, an_dir: Path, design_path: Path, paper_p
     body: list[str] = []
     body += section_summary(results, record_s, poles, agr)
     body += section_tables_1_2(design, identified_plant(design_path), pddo)
-    body += section_design(design, figdir)
+    body += section_design(design, figdir, _design_figure(design_path, figdir))
     body += section_lambda(results, poles, figdir, results_dir)
     body += section_stability(stab, poles, figdir, an_dir)
     body += section_agreement(agr, figdir, an_dir, float(design.nct_e_m[1]))
@@ -532,8 +538,42 @@ def _slug(text: str) -> str:
     return slug(text)
 
 
+def _run_experiment(args: argparse.Namespace) -> Path | None:
+    """`nctf experiment` into OUT/results (with its figures); None if it failed."""
+    from tools import experiment
+    parser = argparse.ArgumentParser()
+    experiment.add_arguments(parser)
+    out = args.out / "results"
+    argv = ["--out", str(out), "--jobs", str(args.jobs)]
+    argv += (["--reps", str(args.reps)] if args.reps else []) + (["--design", str(args.design)] if args.design else [])
+    print(f"nctf report: running the experiment into {out} (nctf experiment {' '.join(argv)})", file=sys.stderr)
+    return out if experiment.run(parser.parse_args(argv)) == 0 else None
+
+
+def _design_figure(design_path: Path, out: Path) -> Path:
+    """Fig. 3a: the committed docs/figures/design-nct.png in a checkout; else drawn from a
+    new run of the design's open-loop experiment on the emulated stage (about a second)."""
+    if DESIGN_FIGURE.is_file():
+        return DESIGN_FIGURE
+    from controller.design import session
+    from controller.laws.design_data import load_design
+    from sim_backend.params import StageParams
+    from tools.design import draw
+    d = load_design(design_path)
+    choices = session.Choices(beta_1_per_s=d.beta_1_per_s, n=d.n, zeta=d.zeta, wn_rad_per_s=d.wn_rad_per_s)
+    design, info, _, _ = session.on_sim(StageParams(), session.Pulse(), choices, "nctf report (Fig. 3a)")
+    path = out / "design-nct.png"
+    draw(design, info, path)
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
-    results_dir: Path = args.results
+    results_dir = args.results
+    if results_dir is None:
+        committed = DEFAULT_RESULTS / "results.json"
+        results_dir = DEFAULT_RESULTS if committed.is_file() and not args.run_experiment else _run_experiment(args)
+        if results_dir is None:
+            return 1
     if not (results_dir / "results.json").is_file():
         print(f"nctf report: {results_dir / 'results.json'} not found; run `nctf experiment --out {results_dir}` "
               "first, or pass --results DIR", file=sys.stderr)
