@@ -1,0 +1,1 @@
+"""The emulated friction stage: in process (`sim` axis) and as devices (`nctf emulate`)."""

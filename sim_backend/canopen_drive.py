@@ -19,7 +19,7 @@ import struct
 from typing import Any, Callable
 
 from canopen import objectdictionary as odmod
-from canopen.objectdictionary import ODArray, ODRecord, ODVariable
+from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError, SdoServer
 
 from config import bundled

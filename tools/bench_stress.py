@@ -403,7 +403,6 @@ def summarise(rows: list[dict], backend: str) -> list[dict]:
     spread that the method itself shows with no load at all."""
     runs = [r for r in rows if r["backend"] == backend and r["case"] != "exit"]
     by_run = {r["run"]: r for r in runs}
-    idle_runs = [r for r in runs if r["case"] == "idle"]
     out = []
     for name in ["idle"] + CASES + ["device emulator killed"]:
         mine = [r for r in runs if r["case"] == name]

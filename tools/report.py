@@ -176,8 +176,17 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     results, meta = doc.get("results", {}), doc.get("meta", {})
-    figs: list[tuple[str, str]] = []
-    # Figs. 5/6: step responses, with the +-100 nm zoom around the target
+    return (_step_figures(figdir, results, traces) + _tracking_figures(figdir, results, meta, traces)
+            + _phase_figures(figdir, meta, traces) + _lambda_figures(figdir, meta, traces))
+
+
+def _star(trs) -> str:
+    return " (* beyond the paper: with feedforward)" if any(c in FF_CONTROLLERS for c, _ in trs) else ""
+
+
+def _step_figures(figdir: Path, results: dict, traces: dict) -> list[tuple[str, str]]:
+    """Figs. 5/6: step responses, with the +-100 nm zoom around the target."""
+    figs = []
     for cond, inp in present(results, "positioning", CONDITIONS, STEPS):
         trs = [(c, traces[k]) for c in ALL_CONTROLLERS if (k := ("positioning", cond, inp, c)) in traces]
         if not trs:
@@ -190,9 +199,13 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         _plot(a1, [(LABEL[c], tr["t"], (tr["x"] - tr["xr"]) * 1e9, COLOR[c]) for c, tr in trs], "t, s",
               "x - xr, nm", "zoom: +-100 nm band", ylim=(-5 * BAND_M * 1e9, 5 * BAND_M * 1e9),
               xlim=(max(0.0, t_lo - 0.05), float(trs[0][1]["t"][-1])), band=BAND_M * 1e9)
-        star = " (* beyond the paper: with feedforward)" if any(c in FF_CONTROLLERS for c, _ in trs) else ""
-        figs.append((f"Step responses, {_tag(cond, inp)}{star}", _save(fig, figdir / f"step-{cond}-{inp}.png")))
-    # Figs. 7/8: tracking errors
+        figs.append((f"Step responses, {_tag(cond, inp)}{_star(trs)}", _save(fig, figdir / f"step-{cond}-{inp}.png")))
+    return figs
+
+
+def _tracking_figures(figdir: Path, results: dict, meta: dict, traces: dict) -> list[tuple[str, str]]:
+    """Figs. 7/8: tracking errors, the first period (not in the indexes) shaded."""
+    figs = []
     for cond, inp in present(results, "tracking", CONDITIONS, SINES):
         trs = [(c, traces[("tracking", cond, inp, c)]) for c in ALL_CONTROLLERS
                if ("tracking", cond, inp, c) in traces]
@@ -203,9 +216,13 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
         _plot(a0, [(LABEL[c], tr["t"], tr["e"] * 1e6, COLOR[c]) for c, tr in trs], "t, s", "e = xr - x, um",
               ylim=_window_ylim([tr["t"] for _, tr in trs], [tr["e"] * 1e6 for _, tr in trs], p1, np.inf))
         a0.axvspan(0.0, p1, color="0.92", zorder=0, label="first period (not in the indexes)")
-        star = " (* beyond the paper: with feedforward)" if any(c in FF_CONTROLLERS for c, _ in trs) else ""
-        figs.append((f"Tracking error, {_tag(cond, inp)}{star}", _save(fig, figdir / f"tracking-{cond}-{inp}.png")))
-    # Figs. 4a/4b: phase plane e vs e' with the NCT e' = -h(e), default condition
+        figs.append((f"Tracking error, {_tag(cond, inp)}{_star(trs)}", _save(fig, figdir / f"tracking-{cond}-{inp}.png")))
+    return figs
+
+
+def _phase_figures(figdir: Path, meta: dict, traces: dict) -> list[tuple[str, str]]:
+    """Figs. 4a/4b: phase plane e vs e' (by the law's D(z)) with the NCT e' = -h(e), default condition."""
+    figs = []
     design = meta.get("design") or {}
     td_s = float(design.get("td_s", 1.0 / (2 * float(design.get("beta_1_per_s", 110.0)))))
     nct_e, nct_de = np.asarray(design.get("nct_e_m", [])), np.asarray(design.get("nct_de_m_per_s", []))
@@ -235,7 +252,12 @@ def make_figures(out: Path, doc: dict, traces: dict) -> list[tuple[str, str]]:
               ylim=tuple(v * 1e6 for v in _window_ylim(es, des, -0.3 * z, z)))
         figs.append((f"Phase plane AR-CM vs CM, {_tag('default', inp)}",
                      _save(fig, figdir / f"phase-default-{inp}.png")))
-    # Figs. 3b/3c: lambda selection
+    return figs
+
+
+def _lambda_figures(figdir: Path, meta: dict, traces: dict) -> list[tuple[str, str]]:
+    """Figs. 3b/3c: lambda = 1/(n beta) selection, 0.1 mm step and 1 mm / 1 Hz tracking."""
+    figs = []
     lam = [(c, traces[("lambda", "default", LAMBDA_STEP, c)]) for c in ("ar-cm_n1", "ar-cm_n2", "ar-cm_n3")
            if ("lambda", "default", LAMBDA_STEP, c) in traces]
     lam_s = [(c, traces[("lambda", "default", LAMBDA_SINE, c)]) for c in ("ar-cm_n1", "ar-cm_n2", "ar-cm_n3")

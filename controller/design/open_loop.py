@@ -212,6 +212,21 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
     if aborted:
         raise ExperimentAborted(f"open-loop experiment interrupted by {aborted} after {ran} of {n} ticks; "
                                 f"amplifier disabled, no design written", aborted)
+    rec = _record(x, cmd, period_s, delay_periods, ticks_run=ran, overruns=overruns, skipped=skipped,
+                  late_max_s=late_max * 1e-9, start_m=start_m, rt_report=rt_report)
+    if rec.overrun_fraction > max_overrun_fraction:
+        raise DesignError(f"refused to build a design: {skipped} of {n} ticks ({100 * rec.overrun_fraction:.1f} %) "
+                          f"were skipped by {overruns} deadline overruns (limit {100 * max_overrun_fraction:g} %); "
+                          f"the record's timing would be distorted. Rerun on a quieter machine "
+                          f"(see [rt]: SCHED_FIFO, cpu pinning)")
+    return rec
+
+
+def _record(x: list[float], cmd: list[float], period_s: float, delay_periods: int, *, ticks_run: int,
+            overruns: int, skipped: int, late_max_s: float, start_m: float, rt_report: list) -> RtRecord:
+    """The run's lists -> RtRecord: skipped ticks' samples interpolated, the applied current
+    = the command delayed by `delay_periods` (eq. 3: i(k) = u(k - d))."""
+    n = len(x)
     xa = np.asarray(x, dtype=float)
     ok = ~np.isnan(xa)
     if not ok.any():
@@ -221,13 +236,7 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
         xa = np.interp(idx, idx[ok], xa[ok])
     c = np.asarray(cmd, dtype=float)
     d = int(delay_periods)
-    applied = np.concatenate([np.zeros(d), c[:-d]]) if d > 0 else c.copy()   # eq. 3: i(k) = u(k - d)
-    rec = RtRecord(t_s=idx * period_s, x_m=xa, applied_a=applied, command_a=c, ticks=n, ticks_run=ran,
-                   overruns=overruns, skipped_ticks=skipped, late_max_s=late_max * 1e-9, start_m=start_m,
-                   rt_report=rt_report)
-    if rec.overrun_fraction > max_overrun_fraction:
-        raise DesignError(f"refused to build a design: {skipped} of {n} ticks ({100 * rec.overrun_fraction:.1f} %) "
-                          f"were skipped by {overruns} deadline overruns (limit {100 * max_overrun_fraction:g} %); "
-                          f"the record's timing would be distorted. Rerun on a quieter machine "
-                          f"(see [rt]: SCHED_FIFO, cpu pinning)")
-    return rec
+    applied = np.concatenate([np.zeros(d), c[:-d]]) if d > 0 else c.copy()
+    return RtRecord(t_s=idx * period_s, x_m=xa, applied_a=applied, command_a=c, ticks=n, ticks_run=ticks_run,
+                    overruns=overruns, skipped_ticks=skipped, late_max_s=late_max_s, start_m=start_m,
+                    rt_report=rt_report)

@@ -1,0 +1,1 @@
+"""The real-time controller service: core and front-end processes, the wire protocol, authentication, the client."""

@@ -1,0 +1,1 @@
+"""Reproducing the paper's findings: linear analysis, closed-loop experiments, metrics, the paper's claims."""
