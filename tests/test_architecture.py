@@ -47,7 +47,7 @@ def package(module: str) -> str:
 
 
 def allowed_table() -> dict[str, set[str]]:
-    text = (ROOT / "docs" / "architecture.md").read_text()
+    text = (ROOT / "docs/architecture.md").read_text()
     table = text[text.index("| package | may import |"):]
     rows = {}
     for line in table.splitlines()[2:]:
