@@ -68,6 +68,25 @@ def test_conditions_one_list() -> None:
     assert analysis_data.CONDITIONS == claims.CONDITIONS == report.CONDITIONS == tuple(CONDITIONS)
 
 
+def test_table1_copies_agree_with_the_papers_values() -> None:
+    """The paper's Table 1 lives in controller/data/paper-results.toml; the dataclass
+    defaults that must repeat it (the emulated stage, the linear plant, paper_design)
+    agree with it."""
+    import inspect
+
+    from controller.study.claims import paper_tables
+    from sim_backend.params import StageParams
+    t1, t2 = paper_tables()
+    st, lin = StageParams(), analysis.PlantModel()
+    for key in ("mass_kg", "force_constant_n_per_a", "viscous_n_s_per_m", "coulomb_n"):
+        assert getattr(st, key) == t1[key], key
+        assert inspect.signature(registry.paper_design).parameters[key].default == t1[key], key
+    for key in ("mass_kg", "force_constant_n_per_a", "viscous_n_s_per_m"):
+        assert getattr(lin, key) == t1[key], key
+    d = registry.paper_design()
+    assert d.beta_1_per_s == t2["ar_cm"]["beta"] == t2["cm"]["beta"]
+
+
 def test_stopping_distance_one_definition() -> None:
     from controller.laws import design_data
     from controller.design import procedure as design_procedure

@@ -27,14 +27,6 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = REPO / "docs" / "results"
 DEFAULT_DESIGN = bundled_config_dir() / "design" / "sim-default.toml"
 DESIGN_FIGURE = REPO / "docs" / "figures" / "design-nct.png"
-#: the paper's Table 1 and Table 2 (its own units; docs/control-laws.md "Table 2 in SI" converts them)
-PAPER_TABLE1 = {"mass_kg": 10.5, "force_constant_n_per_a": 6.12, "viscous_n_s_per_m": 9.3, "coulomb_n": 0.35}
-PAPER_TABLE2 = {"cm": {"beta": 110, "kp": 0.25, "ki": 10.12}, "ar-cm": {"beta": 110, "lambda": 0.003, "kp": 0.25,
-                                                                         "ki": 10.12},
-                "pddo-a": {"kp": 20.57, "kd": 0.6}, "pddo-b": {"kp": 70.57, "kd": 0.5}}
-SI_PER_PAPER_UNIT = 206.7 / 0.5829      # docs/control-laws.md "Table 2 in SI": the paper's K = 206.7 against Kf/M = 0.5829
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory (report.md, report.html, figures/)")
     p.add_argument("--results", type=Path, default=None,
@@ -114,17 +106,19 @@ def _agrees_row(r: dict) -> bool:
 def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
     from sim_backend.params import StageParams
     st = StageParams()
+    t1, t2 = C.paper_tables()
+    si = t2["gain_per_unit_input"] / (st.force_constant_n_per_a / st.mass_kg)   # paper's unit -> A (Table 2 in SI)
     k_nom = st.force_constant_n_per_a / st.mass_kg
     lines = ["## Table 1: the stage model", "",
              "Paper's Table 1 against the emulated stage's parameters (`sim_backend/params.py`) and what the "
              "design procedure identified from its open-loop experiment on that stage (`nctf design`).", ""]
-    rows = [["table mass M, kg", "10.5", _g(st.mass_kg), "-"],
-            ["force constant Kf, N/A", "6.12", _g(st.force_constant_n_per_a), "-"],
+    rows = [["table mass M, kg", f"{t1['mass_kg']:g}", _g(st.mass_kg), "-"],
+            ["force constant Kf, N/A", f"{t1['force_constant_n_per_a']:g}", _g(st.force_constant_n_per_a), "-"],
             ["Kf/M (K), m/s^2/A", _g(k_nom, ".4f"), _g(k_nom, ".4f"), _g(ident.get("k"), ".4f")],
-            ["damping cn, N s/m (the paper prints N/m)", "9.3", _g(st.viscous_n_s_per_m), "-"],
-            ["alpha = cn/M, 1/s", _g(9.3 / 10.5, ".4f"), _g(st.viscous_n_s_per_m / st.mass_kg, ".4f"),
+            ["damping cn, N s/m (the paper prints N/m)", f"{t1['viscous_n_s_per_m']:g}", _g(st.viscous_n_s_per_m), "-"],
+            ["alpha = cn/M, 1/s", _g(t1["viscous_n_s_per_m"] / t1["mass_kg"], ".4f"), _g(st.viscous_n_s_per_m / st.mass_kg, ".4f"),
              _g(ident.get("alpha"), ".4f")],
-            ["maximum friction force Ffmax, N", "0.35", f"{_g(st.coulomb_n)} (Coulomb), {_g(st.static_n)} (static)",
+            ["maximum friction force Ffmax, N", f"{t1['coulomb_n']:g}", f"{_g(st.coulomb_n)} (Coulomb), {_g(st.static_n)} (static)",
              _g(ident["friction_accel"] * st.mass_kg, ".3f") if ident else "-"]]
     lines += xr.md_table(["parameter", "paper", "emulated stage", "identified by the design procedure"], rows)
     err = lambda a, b: abs(a / b - 1.0) * 100.0  # noqa: E731
@@ -137,18 +131,19 @@ def section_tables_1_2(design, ident: dict, pddo: dict) -> list[str]:
               f"{st.bristle_stiffness_n_per_m:.0e} N/m and damping {st.bristle_damping_n_s_per_m:g} N s/m) is not in "
               f"the paper and was calibrated once (`docs/emulated-stage.md`); {ident_s}.", ""]
     lines += ["## Table 2: controller parameters", "",
-              "The paper's Table 2 is in its own units (K = 206.7 per unit input); ours are SI with the current "
-              f"command in A. The factor between them is {SI_PER_PAPER_UNIT:.1f} (`docs/control-laws.md`), which keeps "
+              f"The paper's Table 2 is in its own units (K = {t2['gain_per_unit_input']:g} per unit input); ours are "
+              f"SI with the current command in A. The factor between them is {si:.1f} (`docs/control-laws.md`), which keeps "
               "the loop dynamics identical.", ""]
-    rows = [["CM / AR-CM NCTF", "beta, 1/s", "110", _g(design.beta_1_per_s)],
-            ["AR-CM NCTF", "lambda, s", "0.003", f"{design.lambda_s:.5f} (1/(n beta), n = {design.n})"],
-            ["CM / AR-CM NCTF", "Kp", "0.25", f"{design.kp_a_s_per_m:.2f} A s/m (= {design.kp_a_s_per_m / SI_PER_PAPER_UNIT:.4f})"],
-            ["CM / AR-CM NCTF", "Ki", "10.12", f"{design.ki_a_per_m:.1f} A/m (= {design.ki_a_per_m / SI_PER_PAPER_UNIT:.3f})"]]
+    ar = t2["ar_cm"]
+    rows = [["CM / AR-CM NCTF", "beta, 1/s", f"{ar['beta']:g}", _g(design.beta_1_per_s)],
+            ["AR-CM NCTF", "lambda, s", f"{ar['lambda']:g}", f"{design.lambda_s:.5f} (1/(n beta), n = {design.n})"],
+            ["CM / AR-CM NCTF", "Kp", f"{ar['kp']:g}", f"{design.kp_a_s_per_m:.2f} A s/m (= {design.kp_a_s_per_m / si:.4f})"],
+            ["CM / AR-CM NCTF", "Ki", f"{ar['ki']:g}", f"{design.ki_a_per_m:.1f} A/m (= {design.ki_a_per_m / si:.3f})"]]
     for name in ("pddo-a", "pddo-b"):
         p = pddo[name]
-        pk = PAPER_TABLE2[name]
-        rows += [[name.upper(), "Kp", _g(pk["kp"]), f"{p.kp_a_per_m:.0f} A/m (= {p.kp_a_per_m / SI_PER_PAPER_UNIT:.2f})"],
-                 [name.upper(), "Kd", _g(pk["kd"]), f"{p.kd_a_s_per_m:.1f} A s/m (= {p.kd_a_s_per_m / SI_PER_PAPER_UNIT:.3f})"],
+        pk = t2[name.replace("-", "_")]
+        rows += [[name.upper(), "Kp", f"{pk['kp']:g}", f"{p.kp_a_per_m:.0f} A/m (= {p.kp_a_per_m / si:.2f})"],
+                 [name.upper(), "Kd", f"{pk['kd']:g}", f"{p.kd_a_s_per_m:.1f} A s/m (= {p.kd_a_s_per_m / si:.3f})"],
                  [name.upper(), "observer poles", "-0.1, -0.11 (ambiguous)",
                   f"-10, -11 rad/s (bandwidth {p.observer_bandwidth_rad_per_s:.2f} rad/s)"]]
     lines += xr.md_table(["controller", "parameter", "paper", "ours"], rows)

@@ -39,6 +39,14 @@ def find_paper_toml() -> Path | None:
     return p if p.is_file() else None
 
 
+def paper_tables() -> tuple[dict, dict]:
+    """The paper's Table 1 (model) and Table 2 (controllers, its own units), from the
+    committed paper-results.toml."""
+    import tomllib
+    doc = tomllib.loads(Path(str(files("controller") / "data" / PAPER_TOML)).read_text())
+    return doc["table1"], doc["table2"]
+
+
 # -- numbers ---------------------------------------------------------------------------
 def fmt(v: float | None) -> str:
     """3 significant figures; '-' for missing."""
