@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from controller.design.procedure import PulsePlan
-from controller.rt.clock import RtClock, VirtualClock
+from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import munlockall, setup_realtime, undo_realtime
 from controller.loop.supervisor import Limits, Supervisor
 from hal.errors import FAULT_NAMES, FAULT_NONE, DesignError
@@ -163,9 +163,9 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
             deadline = t0 + k * T
             now = wait(deadline)
             if now - deadline >= T:            # the whole period has passed: skip, do not burst
-                k_run = (now - t0) // T
+                k_run, n_skip = schedule(k, now, t0, T)      # the service's overrun policy
                 overruns += 1
-                skipped += k_run - k
+                skipped += n_skip
                 note_overrun(k_run * period_s)
                 j = k
                 while j < k_run and j < n:     # the drive holds the last command meanwhile
