@@ -20,10 +20,10 @@ import ipaddress
 
 from config import resolve as resolve_config
 from controller.loop.supervisor import Limits
-from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
 from hal.interfaces import Axis
+from hal import config as cfg
 from sim_backend.params import StageParams
 
 

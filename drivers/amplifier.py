@@ -23,11 +23,11 @@ import struct
 import time
 from typing import Any, Callable
 
-from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
-from drivers import cia402_framing as f
 from drivers.canopen_setup import DriveReport, start_up
 from drivers.config import AmplifierConfig
 from drivers.socketcand_raw import SocketcandRaw
+from drivers import cia402_framing as f
+from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
 
 D_EMCY = "amplifier: EMCY received"
 D_FAULT_SW = "amplifier: statusword reports a fault"

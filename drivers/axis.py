@@ -19,14 +19,14 @@ import select
 import time
 from typing import Any
 
-from hal.errors import FAULT_NONE, HalError
-from hal.interfaces import ACTIVE, UNCONFIGURED, Axis
-from drivers import cia402_framing as f
 from drivers.amplifier import D_BUS, D_LOST, Amplifier
 from drivers.amplifier import D_CLOSED as D_AMP_CLOSED
 from drivers.config import HwConfig, hw_config
-from drivers.interferometer import D_IO, Interferometer
 from drivers.interferometer import D_CLOSED as D_IFM_CLOSED
+from drivers.interferometer import D_IO, Interferometer
+from drivers import cia402_framing as f
+from hal.errors import FAULT_NONE, HalError
+from hal.interfaces import ACTIVE, UNCONFIGURED, Axis
 
 _VIRTUAL_POLL_S = 20e-6     # a bus without a descriptor (python-can virtual): poll this often
 

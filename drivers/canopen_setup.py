@@ -19,9 +19,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from hal.errors import HalError
-from drivers import cia402_framing as f
 from drivers.config import AmplifierConfig
+from drivers import cia402_framing as f
+from hal.errors import HalError
 
 NAMES = {
     0x1000: "device type", 0x1001: "error register", 0x1005: "COB-ID SYNC", 0x1006: "communication cycle period",

@@ -16,8 +16,8 @@ import select
 import termios
 import time
 
-from hal.errors import FAULT_BEAM, FAULT_NONE, FAULT_SENSOR, HalError
 from drivers.config import InterferometerConfig
+from hal.errors import FAULT_BEAM, FAULT_NONE, FAULT_SENSOR, HalError
 from drivers.interferometer_framing import (
     FRAME_LEN, REQ_IDENTIFY, REQ_POSITION, REQ_STATUS, REQ_ZERO, ST_BEAM_OK, ST_GLITCH,
     ST_NO_REF, ST_OVERFLOW, CountScale, FrameParser,

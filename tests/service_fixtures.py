@@ -10,10 +10,10 @@ from pathlib import Path
 
 from controller import deploy_config
 
-from controller.service import logs
-from controller.service import protocol as P
 from controller.rt.clock import VirtualClock
 from controller.service.core import Service
+from controller.service import logs
+from controller.service import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "config" / "sim.toml"

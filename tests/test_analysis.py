@@ -10,10 +10,10 @@ import control
 import numpy as np
 import pytest
 
-from controller.study import analysis as an
 from controller.laws.nctf import NctfLaw
 from controller.laws.pddo import PddoLaw, load_pddo_all
 from controller.laws.registry import paper_design
+from controller.study import analysis as an
 
 T = an.PERIOD_S
 X2 = an.NOMINAL.with_mass_scale(2.0)

@@ -16,11 +16,11 @@ import pytest
 import scipy.linalg
 from scipy.optimize import linear_sum_assignment
 
-from controller.study import analysis as an
 from controller.laws.design_data import NctfDesign, load_design
 from controller.laws.filters import tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.nctf import NctfLaw
 from controller.laws.pddo import PddoParams, load_pddo_all
+from controller.study import analysis as an
 from sim_backend.params import StageParams
 
 T = an.PERIOD_S

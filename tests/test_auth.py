@@ -24,12 +24,12 @@ import pytest
 import zmq
 import zmq.auth
 
-from controller.service import auth as A
-from controller import deploy_config
 from controller.deploy_config import is_local_endpoint
-from controller.service import protocol as P
-from controller.service.client import Client, CurveKeys, Message, ServiceError, ServiceTimeout, concat
 from controller.loop.trajectory import Move, Pva, Sine, Stop, stop_deceleration
+from controller.service.client import Client, CurveKeys, Message, ServiceError, ServiceTimeout, concat
+from controller.service import auth as A
+from controller.service import protocol as P
+from controller import deploy_config
 from hal.errors import ConfigError
 
 try:

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.service import protocol as P
 from controller.service.client import Batch, Client, Message, ServiceTimeout, concat
+from controller.service import protocol as P
 
 
 def tlm(seq, k0, n=25):

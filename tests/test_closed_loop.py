@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from controller.laws.design_data import load_design
-from controller.study.experiments import RunSpec, run_closed_loop, run_metrics
 from controller.laws.pddo import load_pddo_all
+from controller.study.experiments import RunSpec, run_closed_loop, run_metrics
 from sim_backend.params import StageParams
 
 STAGE = StageParams(sensor_noise_m=1e-9)

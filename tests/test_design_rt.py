@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.design.open_loop import ExperimentAborted, experiment_limits, run_open_loop
 from controller.design import procedure as dp
 from controller.laws.design_data import load_design
-from controller.design.open_loop import ExperimentAborted, experiment_limits, run_open_loop
-from controller.rt.clock import VirtualClock
 from controller.loop.supervisor import Limits
+from controller.rt.clock import VirtualClock
 from drivers import cia402_framing as f
 from hal.errors import FAULT_BEAM, DesignError
 from sim_backend.axis import SimAxis

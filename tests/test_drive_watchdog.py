@@ -25,8 +25,8 @@ from pathlib import Path
 
 import pytest
 
-from drivers import cia402_framing as f
 from drivers.config import AmplifierConfig
+from drivers import cia402_framing as f
 from sim_backend.emulator import EmulatorControl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,10 +36,10 @@ SLACK_S = 25e-3
 DRIVER = r"""
 import json, sys, time
 sys.path.insert(0, {root!r})
-from drivers import cia402_framing as f
-from drivers.config import AmplifierConfig
 from drivers.amplifier import Amplifier
 from drivers.config import AmplifierConfig
+from drivers.config import AmplifierConfig
+from drivers import cia402_framing as f
 cfg = AmplifierConfig(**json.loads(sys.argv[1]))
 amp = Amplifier(cfg)
 amp.configure(400e-6)

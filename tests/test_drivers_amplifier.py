@@ -26,9 +26,9 @@ from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictio
 from canopen.objectdictionary import datatypes as dt
 from canopen.sdo import SdoAbortedError
 
-from drivers import cia402_framing as f
 from drivers.amplifier import D_HB_AGE, Amplifier
 from drivers.config import AmplifierConfig
+from drivers import cia402_framing as f
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, HalError
 
 ROOT = Path(__file__).resolve().parents[1]

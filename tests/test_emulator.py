@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from drivers import cia402_framing as f
 from drivers.axis import make_hw_axis
+from drivers import cia402_framing as f
 from hal.errors import FAULT_ACTUATOR, FAULT_BEAM, FAULT_SENSOR, HalError
 from hal.interfaces import ACTIVE, FAULT, INACTIVE
 from sim_backend.emulator import Emulator, EmulatorConfig, EmulatorControl

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 import zmq
 
-from controller.service.client import Client, ServiceError
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_OVERRUN
+from controller.service.client import Client, ServiceError
 from drivers import cia402_framing as f
 from hal.errors import FAULT_ACTUATOR, FAULT_BEAM
 from sim_backend.emulator import EmulatorControl

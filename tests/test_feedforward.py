@@ -13,12 +13,12 @@ import pytest
 
 from controller.design import procedure as dp
 from controller.laws.design_data import load_design
-from controller.study.experiments import Input, simulate
-from controller.loop.feasibility import Feasibility
 from controller.laws.feedforward import Feedforward, FeedforwardDesign, load_feedforward
 from controller.laws.pddo import load_pddo_all
-from controller.study.metrics import sine_metrics, step_metrics
+from controller.loop.feasibility import Feasibility
 from controller.loop.trajectory import Buffered, Move, Pva, Reference, Sine
+from controller.study.experiments import Input, simulate
+from controller.study.metrics import sine_metrics, step_metrics
 from sim_backend.params import StageParams
 
 try:

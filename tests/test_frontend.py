@@ -20,8 +20,8 @@ try:
 except ImportError:  # pragma: no cover
     from test_service_subprocess import Server, request
 
-from controller.service import protocol as P
 from controller.service.client import Client
+from controller.service import protocol as P
 
 
 def free_port() -> int:

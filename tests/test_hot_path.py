@@ -12,9 +12,9 @@ import tracemalloc
 from controller.laws.design_data import load_design
 from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import make_law
-from controller.loop.tick import ControlLoop
 from controller.loop.recorder import Recorder
 from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.tick import ControlLoop
 from controller.loop.trajectory import Reference, Sine
 from hal.registry import make_axis
 from sim_backend.params import StageParams

@@ -9,8 +9,8 @@ import math
 
 import pytest
 
-from controller.laws.design_data import NctfDesign
 from controller.laws.curves import OddCurve
+from controller.laws.design_data import NctfDesign
 from controller.laws.filters import FilteredDerivative, tustin_lowpass2, tustin_lowpass2_s2
 from controller.laws.nctf import NctfLaw
 from controller.laws.pddo import PddoLaw, PddoParams, load_pddo, load_pddo_all

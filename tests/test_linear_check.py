@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from controller.study import analysis as an
-from controller.study import linear_check as lc
 from controller.laws.design_data import load_design
 from controller.laws.pddo import load_pddo_all
+from controller.study import analysis as an
+from controller.study import linear_check as lc
 from sim_backend.params import StageParams
 from sim_backend.plant import FrictionStage
 

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from controller.laws.base import Law
-from controller.loop.tick import ControlLoop, run_virtual
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT, Recorder
 from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.tick import ControlLoop, run_virtual
 from controller.loop.trajectory import Reference, Step
 from hal.errors import FAULT_ACTUATOR, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis

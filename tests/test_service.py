@@ -11,8 +11,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from controller.service import protocol as P
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT
+from controller.service import protocol as P
 from hal.errors import FAULT_INTERNAL
 from hal.interfaces import ACTIVE, FAULT
 

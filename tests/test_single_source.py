@@ -8,13 +8,13 @@ import re
 import typing
 from pathlib import Path
 
-from controller import deploy_config
-from controller.laws import registry
-from controller.service import protocol
-from controller.service.core import Service
-from controller.study import analysis
 from controller.laws.base import LAW_NAMES
+from controller.laws import registry
 from controller.loop.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
+from controller.service.core import Service
+from controller.service import protocol
+from controller.study import analysis
+from controller import deploy_config
 from sim_backend.params import CONDITIONS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.service import protocol as P
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN
 from controller.rt.clock import VirtualClock
+from controller.service import protocol as P
 from hal.errors import FAULT_BEAM, FAULT_NAMES, FAULT_SENSOR
 from hal.interfaces import ACTIVE
 

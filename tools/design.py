@@ -20,8 +20,8 @@ import numpy as np
 
 from controller.design import session
 from controller.laws.design_data import save_design
-from hal import config as cfg
 from hal.errors import DesignError, NctfError
+from hal import config as cfg
 from sim_backend.params import StageParams
 
 DEFAULT_OUT = "config/design/sim-default.toml"

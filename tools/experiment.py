@@ -19,8 +19,8 @@ from controller.laws.pddo import load_pddo_all
 from controller.laws.registry import paper_design
 from controller.study.experiments import CONTROLLERS, INPUTS, PAPER_CONTROLLERS
 from controller.study.plan import ExperimentConfig, all_specs, gather, run_all
-from hal import config as cfg
 from hal.errors import ConfigError
+from hal import config as cfg
 from sim_backend.params import CONDITIONS, StageParams
 
 DEFAULT_DESIGN = "config/design/sim-default.toml"

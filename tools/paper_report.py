@@ -18,9 +18,9 @@ import tomllib
 from pathlib import Path
 
 from config import directory as bundled_config_dir
-from tools import analyze
 from controller.study import analysis_data
 from controller.study import claims as C
+from tools import analyze
 from tools import report as xr   # the experiment tables and figure helpers
 
 REPO = Path(__file__).resolve().parents[1]

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from controller.design.procedure import PulsePlan
+from controller.loop.supervisor import Limits, Supervisor
 from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import munlockall, setup_realtime, undo_realtime
-from controller.loop.supervisor import Limits, Supervisor
 from hal.errors import FAULT_NAMES, FAULT_NONE, DesignError
 from hal.interfaces import Axis
 

@@ -16,9 +16,9 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
+from hal import config as cfg
 
 
 def pi_gains(zeta: float, wn_rad_per_s: float, k_m_per_s2_per_a: float) -> tuple[float, float]:

@@ -34,9 +34,9 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hal import config as cfg
 from hal.config import rng
 from hal.errors import ConfigError
+from hal import config as cfg
 
 #: exp(-x) below float resolution of anything it multiplies (as sim_backend.friction)
 _EXP_CUTOFF = 40.0

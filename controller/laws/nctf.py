@@ -10,9 +10,9 @@
 
 from __future__ import annotations
 
-from controller.laws.design_data import NctfDesign
 from controller.laws.base import Law
 from controller.laws.curves import OddCurve
+from controller.laws.design_data import NctfDesign
 from controller.laws.filters import FilteredDerivative
 
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from config import bundled
-from hal import config as cfg
-from hal.config import rng
 from controller.laws.base import Law
 from controller.laws.filters import FilteredDerivative, tustin_lowpass2, tustin_lowpass2_s2
+from hal.config import rng
+from hal import config as cfg
 
 #: the bundled config/controllers.toml (package data of the `config` package)
 DEFAULT_CONTROLLERS_TOML = bundled("controllers.toml")

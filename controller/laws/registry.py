@@ -5,8 +5,8 @@ design step I; section 3.2 I-IV, eq. 2)."""
 from __future__ import annotations
 
 
-from controller.laws.design_data import NctfDesign, pi_gains, stopping_distance_m
 from controller.laws.base import LAW_NAMES, Law
+from controller.laws.design_data import NctfDesign, pi_gains, stopping_distance_m
 from hal.errors import ConfigError
 
 # LAW_NAMES is defined in controller.laws.base (imported above) and re-exported here

@@ -16,8 +16,8 @@ import time
 from hal.errors import FAULT_ACTUATOR, FAULT_NONE, FAULT_SENSOR
 from hal.interfaces import ACTIVE, Axis
 
-from controller.laws.feedforward import Feedforward
 from controller.laws.base import Law
+from controller.laws.feedforward import Feedforward
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, Recorder
 from controller.loop.supervisor import Supervisor
 from controller.loop.trajectory import Reference

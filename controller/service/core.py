@@ -25,18 +25,18 @@ from typing import Any
 
 import numpy as np
 
-from controller.service import logs
-from controller.service import protocol as P
-from controller.deploy_config import build_axis
-from controller.service.build import build_feedforward, build_laws, ranges_of
-from controller.service.channel import K_REQ, CoreChannel
 from controller.deploy_config import DeployConfig
-from controller.loop.tick import ControlLoop
+from controller.deploy_config import build_axis
 from controller.loop.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
+from controller.loop.supervisor import Supervisor
+from controller.loop.tick import ControlLoop
+from controller.loop.trajectory import Buffered, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
 from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import setup_realtime, undo_realtime
-from controller.loop.supervisor import Supervisor
-from controller.loop.trajectory import Buffered, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
+from controller.service.build import build_feedforward, build_laws, ranges_of
+from controller.service.channel import K_REQ, CoreChannel
+from controller.service import logs
+from controller.service import protocol as P
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 

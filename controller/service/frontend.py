@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import zmq
 
+from controller.loop.trajectory import spline_coefficients
+from controller.service.build import build_feedforward, ranges_of
 from controller.service import auth as A
 from controller.service import channel as C
 from controller.service import protocol as P
-from controller.service.build import build_feedforward, ranges_of
-from controller.loop.trajectory import spline_coefficients
 from hal.errors import NctfError
 
 EXIT_CORE_LOST = 3

@@ -13,11 +13,11 @@ from controller.laws.base import LAW_NAMES
 from controller.laws.design_data import NctfDesign
 from controller.laws.feedforward import Feedforward, FeedforwardDesign
 from controller.laws.registry import make_law
-from controller.loop.tick import ControlLoop, run_virtual
-from controller.study.metrics import sine_metrics, step_metrics
 from controller.loop.recorder import Recorder
 from controller.loop.supervisor import Limits, Supervisor
+from controller.loop.tick import ControlLoop, run_virtual
 from controller.loop.trajectory import Move, Reference, Sine, Step
+from controller.study.metrics import sine_metrics, step_metrics
 from hal.registry import make_axis
 from sim_backend.params import StageParams
 

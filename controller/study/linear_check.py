@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.study.analysis import LoopAnalysis
 from controller.laws.design_data import NctfDesign
+from controller.study.analysis import LoopAnalysis
 from controller.study.experiments import Input, simulate
 from controller.study.metrics import step_metrics
 from sim_backend.params import StageParams

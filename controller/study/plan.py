@@ -14,8 +14,8 @@ import numpy as np
 
 from controller.laws.design_data import NctfDesign
 from controller.study.experiments import CONTROLLERS, INPUTS, RunSpec, run_closed_loop, run_metrics
-from hal import config as cfg
 from hal.errors import ConfigError
+from hal import config as cfg
 from sim_backend.params import CONDITIONS, StageParams
 
 #: the channels of a run's trace file (DIR/traces/<run_id>.npz)
