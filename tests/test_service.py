@@ -210,6 +210,31 @@ def test_buffered_trajectory_plays_at_loop_rate():
     assert xr.max() <= 30e-6 * (1 + 0.05)                 # a cubic passes a plateau by a few %, here < 5 %
 
 
+def test_a_replaced_trajectory_is_freed_in_the_next_period_not_the_accepting_one():
+    """Freeing a large trajectory costs the core ~0.2 ms (its buffers unmapped); the
+    reference keeps the segment it replaced until the next period's after-phase, so
+    that cost and the new request's never share one period (docs/service.md)."""
+    import gc
+    import weakref
+
+    from controller.loop.trajectory import Buffered
+    h = Harness()
+    h.ticks(10)
+    h.cmd("enable")
+    x = h.svc.loop.x_m
+    assert h.cmd("trajectory", dt=4e-3, points=[x, x + 1e-6, x + 2e-6, x + 2e-6])["ok"]
+    first = h.svc.reference.segment
+    assert isinstance(first, Buffered)
+    gone = weakref.ref(first)
+    del first
+    h.ticks(3)
+    assert h.cmd("hold")["ok"]                     # replaces the trajectory, outside the tick
+    assert h.svc.reference.retired is gone()       # kept: not freed by the command itself
+    h.ticks(1)                                     # the next period's after-phase frees it
+    gc.collect()
+    assert h.svc.reference.retired is None and gone() is None
+
+
 def test_disable_zeroes_current_at_once_and_reference_holds():
     h = Harness()
     h.ticks(10)

@@ -301,6 +301,10 @@ class Reference:
         self._ahead = Pva(position_m)
         self.ahead = self.now
         self.preview_s = 0.0
+        #: the segment that set() replaced, kept until release_retired(): freeing a large
+        #: trajectory (the front-end's buffers, MBs unmapped) costs ~0.2 ms, which the core
+        #: pays in the next period's slack instead of the one that accepted the new one
+        self.retired: Segment | None = None
 
     def set_preview(self, preview_s: float) -> None:
         """Look-ahead of `ahead` [s] (not tick-safe)."""
@@ -308,8 +312,14 @@ class Reference:
         self.ahead = self._ahead if self.preview_s > 0.0 else self.now
 
     def set(self, segment: Segment) -> None:
+        if self.retired is None:     # one kept; a second set() in the same period frees the first
+            self.retired = self.segment
         self.segment = segment
         self._pending_jump = True    # the first sample of a new segment may jump
+
+    def release_retired(self) -> None:
+        """Drop the segment set() replaced (outside the tick: may free a trajectory)."""
+        self.retired = None
 
     def hold(self, position_m: float | None = None) -> None:
         self.set(Hold(self.last_m if position_m is None else position_m))

@@ -475,6 +475,7 @@ class Service:
         if limit >= 0:
             limit += n_run
         loop = self.loop
+        ref = self.reference
         note_cause = self._note_cause
         t_tick_end = t_idle = now_ns()
         prev_read = prev_tick = 0
@@ -526,6 +527,8 @@ class Service:
                 self._check_state_change()
             if rec.count - self.batch_start >= B:
                 self._close_batch(B)
+            if ref.retired is not None:          # a trajectory replaced last period: free it now
+                ref.release_retired()
             if readable is not None:
                 if readable():
                     self._poll_channel(now)
