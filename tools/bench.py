@@ -7,6 +7,7 @@
     tracking moves and the paper's sines with and without feedforward (tools/bench_tracking.py)
     stress   what clients can do to the loop, against an idle run (tools/bench_stress.py)
     auth     what CURVE authentication costs: round trips and telemetry with and without (tools/bench_auth.py)
+    upload   what 100k-point trajectory uploads cost the core: skipped periods by cause (tools/bench_upload.py)
 
 Medians over repeats measured in one run; the machine is shared and noisy.
 """
@@ -22,7 +23,7 @@ import time
 
 from controller.laws.base import LAW_NAMES
 
-WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth")
+WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth", "upload")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers",
                                      "tracking": "tools.bench_tracking", "stress": "tools.bench_stress",
-                                     "auth": "tools.bench_auth"}[args.what])
+                                     "auth": "tools.bench_auth", "upload": "tools.bench_upload"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.rest)) or 0)
