@@ -21,7 +21,7 @@ import os
 import stat
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import msgpack
 import zmq
@@ -58,9 +58,16 @@ def _pack(obj: Any) -> bytes:
 class CoreChannel:
     """The core's end. `recv()` never blocks; every `send_*` never blocks."""
 
-    def __init__(self, runtime_dir: str | Path, out_hwm: int = 1000, in_hwm: int = 64) -> None:
+    def __init__(self, runtime_dir: str | Path, out_hwm: int = 1000, in_hwm: int = 64,
+                 io_cpus: Iterable[int] = ()) -> None:
+        """`io_cpus`: the CPUs zmq's I/O thread may run on (empty: any). The core passes
+        every CPU but its own: the kernel here does not preempt (PREEMPT_NONE), so the
+        I/O thread's copy of a 3 MB trajectory on the loop's CPU delays the loop's
+        wake-up, whatever their priorities (docs/service.md)."""
         in_ep, out_ep = endpoints(runtime_dir)
         self.ctx = zmq.Context(io_threads=1)
+        for cpu in io_cpus:                               # before the first socket starts the thread
+            self.ctx.set(zmq.THREAD_AFFINITY_CPU_ADD, int(cpu))
         self.pull = self.ctx.socket(zmq.PULL)
         self.pull.setsockopt(zmq.RCVHWM, in_hwm)
         self.pull.setsockopt(zmq.LINGER, 0)

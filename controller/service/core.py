@@ -702,6 +702,15 @@ def wait_for_frontend(ch: CoreChannel, timeout_s: float, stopped: Any = lambda: 
     return False
 
 
+def _io_cpus(core_cpu: int, realtime: bool) -> list[int]:
+    """The CPUs for the channel's zmq I/O thread: all this process may use but the
+    loop's ([rt] cpu), when the loop is pinned and another CPU is left; else any."""
+    if not realtime or core_cpu < 0 or not hasattr(os, "sched_getaffinity"):
+        return []
+    others = sorted(os.sched_getaffinity(0) - {core_cpu})
+    return others
+
+
 def _fixed_mmap_threshold(threshold_bytes: int = 128 * 1024) -> None:
     """glibc raises its mmap threshold after a large block is freed, so the next
     trajectories' arrays come from the heap and are never returned; with mlockall the
@@ -737,7 +746,7 @@ def core_main(argv: list[str] | None = None) -> int:
     cfg = deploy_config.load(args.config)
     _fixed_mmap_threshold()
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
-    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max)
+    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt))
     writer = CoreLogWriter(ch, stream)
     log = structlog.wrap_logger(writer, processors=logs.PROCESSORS,
                                 wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[cfg.log.level]))
