@@ -243,3 +243,44 @@ def test_client_cli_record_plot_and_bad_input_over_the_wire(tmp_path):
         code = srv.stop()
     assert code == 0
     assert_safe_final_state(srv, 0)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to pin the core apart")
+def test_pinned_core_has_its_cpu_to_itself(tmp_path):
+    """[rt] cpu and frontend_cpu: the core's loop thread runs on its CPU, and no other
+    thread of the core or the front-end may run there (zmq's I/O threads, a BLAS worker
+    started at import): on a kernel that does not preempt inside system calls, their
+    copies would delay the loop's wake-up (docs/service.md)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    core_cpu, front_cpu = cpus[-1], cpus[0]
+    cfg = sim_config(tmp_path)
+    text = re.sub(r"^cpu = -?\d+", f"cpu = {core_cpu}\nfrontend_cpu = {front_cpu}", cfg.read_text(), count=1,
+                  flags=re.M)
+    cfg.write_text(text)
+    srv = Server(tmp_path)
+    try:
+        core_pid, front_pid = srv.find("core_started")["pid"], srv.find("frontend_started")["pid"]
+
+        def cpu_set(text):                                   # "0-2,5" -> {0, 1, 2, 5}
+            out = set()
+            for part in text.split(","):
+                lo, _, hi = part.partition("-")
+                out |= set(range(int(lo), int(hi or lo) + 1))
+            return out
+
+        def threads(pid):
+            out = {}
+            for task in Path(f"/proc/{pid}/task").iterdir():
+                status = (task / "status").read_text()
+                allowed = next(ln.split(":", 1)[1].strip() for ln in status.splitlines()
+                               if ln.startswith("Cpus_allowed_list"))
+                out[int(task.name)] = cpu_set(allowed)
+            return out
+
+        core, front = threads(core_pid), threads(front_pid)
+        assert core.pop(core_pid) == {core_cpu}, core        # the loop: the core's main thread
+        assert core, "the core has its zmq I/O threads"
+        assert all(core_cpu not in allowed for allowed in core.values()), core
+        assert all(allowed == {front_cpu} for allowed in front.values()), front
+    finally:
+        assert srv.stop() == 0

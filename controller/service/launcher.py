@@ -67,7 +67,7 @@ class Launcher:
             cmd += ["--seconds", repr(self.seconds)]
         if not self.realtime:
             cmd += ["--no-rt"]
-        self.core = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        self.core = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=process_env())
         line = self.core.stdout.readline() if self.core.stdout else ""
         if line.strip() != "ready":
             self.core.wait()
@@ -80,7 +80,7 @@ class Launcher:
             cmd += ["--command", self.command]
         if self.telemetry:
             cmd += ["--telemetry", self.telemetry]
-        self.front = subprocess.Popen(cmd)
+        self.front = subprocess.Popen(cmd, env=process_env())
         self._log("frontend_started", pid=self.front.pid)
 
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
@@ -148,6 +148,19 @@ class Launcher:
         if self.front is not None and self.front.poll() is None:
             self.front.send_signal(signal.SIGTERM)
             _wait(self.front, timeout_s)
+
+
+#: numpy's BLAS would start a worker thread per CPU at import, before the process pins
+#: itself ([rt] cpu, frontend_cpu), so one of them could run on the loop's CPU: neither
+#: process needs a threaded BLAS (the core does no linear algebra after start-up, the
+#: front-end's spline is banded), so both run single-threaded
+SINGLE_THREADED_MATH = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def process_env() -> dict[str, str]:
+    """The environment of the core and the front-end: ours, with single-threaded math
+    libraries unless the user set them."""
+    return {**SINGLE_THREADED_MATH, **os.environ}
 
 
 def _wait(p: subprocess.Popen | None, timeout_s: float) -> int:
