@@ -96,8 +96,7 @@ def test_the_service_processes_stay_apart():
 
 
 def test_no_import_cycles():
-    graph = {m: {t for t in _imports(p) if t in MODULES and t != m} for m, p in MODULES.items()}
-    graph = {m: {t for t in deps if t != "controller"} for m, deps in graph.items()}
+    graph = {m: {t for t in _imports(p) if t in MODULES and t not in (m, "controller")} for m, p in MODULES.items()}
     state: dict[str, int] = {}          # 1: on the path, 2: done
     path: list[str] = []
 

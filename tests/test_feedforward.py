@@ -11,7 +11,6 @@ import math
 import numpy as np
 import pytest
 
-from controller.design import procedure as dp
 from controller.laws.design_data import load_design
 from controller.laws.feedforward import Feedforward, FeedforwardDesign, load_feedforward
 from controller.laws.pddo import load_pddo_all
@@ -217,6 +216,7 @@ def test_friction_x4_settling_loss_is_the_viscous_model_error_not_the_friction_t
     assert -5e-6 < np.min(tr_nom["e"][stop - 50:stop + 50]) < -2e-6   # past the target by the ramp lag
     assert ts_visc < 0.6 * ts_alone                               # the viscous mismatch is the loss ...
     assert abs(ts_fric - ts_nom) < 5e-3                           # ... not the friction term's level
+
 
 def test_ar_cm_friction_x4_settling_is_bounded_by_the_ramp_lag_and_the_bristle(plant):
     """Issue 14, target 4, the AR-CM case that stays not met (docs/benchmarks.md): a lower

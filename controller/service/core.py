@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.deploy_config import DeployConfig
-from controller.deploy_config import build_axis
+from controller.deploy_config import DeployConfig, build_axis
 from controller.loop.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
 from controller.loop.supervisor import Supervisor
 from controller.loop.tick import ControlLoop
@@ -707,8 +706,7 @@ def _io_cpus(core_cpu: int, realtime: bool) -> list[int]:
     loop's ([rt] cpu), when the loop is pinned and another CPU is left; else any."""
     if not realtime or core_cpu < 0 or not hasattr(os, "sched_getaffinity"):
         return []
-    others = sorted(os.sched_getaffinity(0) - {core_cpu})
-    return others
+    return sorted(os.sched_getaffinity(0) - {core_cpu})
 
 
 def _fixed_mmap_threshold(threshold_bytes: int = 128 * 1024) -> None:

@@ -43,7 +43,7 @@ def paper_tables() -> tuple[dict, dict]:
     """The paper's Table 1 (model) and Table 2 (controllers, its own units), from the
     committed paper-results.toml."""
     import tomllib
-    doc = tomllib.loads(Path(str(files("controller") / "data" / PAPER_TOML)).read_text())
+    doc = tomllib.loads(find_paper_toml().read_text())
     return doc["table1"], doc["table2"]
 
 
