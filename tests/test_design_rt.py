@@ -71,8 +71,15 @@ def plan(**kw) -> dp.PulsePlan:
 
 # -- sim backend through a deployment config, real-time clock --------------------------------------------
 def test_sim_deployment_real_clock_matches_virtual_design(tmp_path):
+    """The tool's refusal of a record with more than 3 % of its ticks skipped is tested
+    under the virtual clock (test_too_many_overruns_refuse_the_design); here the limit is
+    raised, because the VM this runs on may wake the loop late often (cyclictest here:
+    10-13 wake-ups a second later than 400 us, 2026-12-17), and the physics is what is
+    asserted: with the sim stage living through every gap, a record skipping far more
+    still gives the same design (test_a_record_with_many_skipped_ticks_gives_the_same_design)."""
     out = tmp_path / "d.toml"
-    args = parse("--config", str(sim_config(tmp_path)), "--out", str(out), "--figure", "")
+    args = parse("--config", str(sim_config(tmp_path)), "--out", str(out), "--figure", "",
+                 "--max-overrun-fraction", "0.5")
     design, info, plan_, (t, x, i) = design_tool.run_design(args)
     rec = info["rt"]
     assert info["backend"] == "sim" and rec.t_s[1] == pytest.approx(PERIOD_S)
@@ -80,10 +87,14 @@ def test_sim_deployment_real_clock_matches_virtual_design(tmp_path):
     assert design.gain_m_per_s2_per_a == pytest.approx(K_TRUE, rel=0.02)
     for e in (1e-3, 5e-3):
         assert nct_at(design, e) == pytest.approx(nct_at(SIM_DESIGN, e), rel=0.03), e
-    # the pulse as planned: 2 A for ~26.8 ms, applied one period after it was written (eq. 3)
+    # the pulse as planned: 2 A for ~26.8 ms, applied one period after it was written
+    # (eq. 3); a gap that began inside the pulse holds 2 A until the next tick that ran
     n_pulse = int(round(plan_.duration_s / PERIOD_S))
-    assert np.all(rec.command_a[:n_pulse] == 2.0) and np.all(rec.command_a[n_pulse:] == 0.0)
-    assert i[0] == 0.0 and np.all(i[1:n_pulse + 1] == 2.0) and i[n_pulse + 1] == 0.0
+    assert np.all(rec.command_a[:n_pulse] == 2.0)
+    tail = rec.command_a[n_pulse:]
+    held = int(np.argmax(tail == 0.0))
+    assert held <= rec.skipped_ticks and np.all(tail[:held] == 2.0) and np.all(tail[held:] == 0.0)
+    assert i[0] == 0.0 and np.all(i[1:n_pulse + 1] == 2.0) and np.all(i[n_pulse + 1 + held:] == 0.0)
     # the real-time set-up is undone (this is the pytest process)
     assert os.sched_getscheduler(0) == os.SCHED_OTHER and gc.isenabled()
     print(f"\nsim, real clock: K = {design.gain_m_per_s2_per_a:.4f} (Kf/M {K_TRUE:.4f}), overruns {rec.overruns} "
@@ -137,6 +148,32 @@ def test_skipped_ticks_are_counted_held_and_interpolated():
     # the drive holds the pulse over the skipped tick; the applied current is it, one period later
     assert rec.command_a[10] == 2.0 and rec.applied_a[11] == 2.0
     assert ax.state == "inactive" and ax.stage.applied_current_a == 0.0
+
+
+def test_a_record_with_many_skipped_ticks_gives_the_same_design():
+    """Late wake-ups as this VM gives them at its worst (seen: 3-17 % of the ticks of a
+    real-clock record skipped, gaps up to ~12 periods), placed at random under the
+    virtual clock: 15 % of the ticks skipped, and K and the NCT stay within the
+    real-clock test's tolerances of the clean record's design. The sim stage lives
+    through each gap (SimAxis.skip) and the skipped samples are interpolated, so the
+    3 % refusal is for hardware records (a guess where the real stage was), not for
+    this; it is what lets test_sim_deployment_real_clock_matches_virtual_design raise
+    the limit and still assert the physics."""
+    pl = plan()
+    lim = experiment_limits(Limits(), 20e-3)
+    clean_rec = run_open_loop(configured_sim(), pl, PERIOD_S, lim, clock=VirtualClock())
+    clean, _ = dp.design_from_record(clean_rec.t_s, clean_rec.x_m, clean_rec.applied_a)
+    rng = np.random.default_rng(7)
+    clock = VirtualClock()
+    for w in rng.choice(np.arange(5, 2400), size=75, replace=False):
+        clock.add_lateness(int(w), (rng.integers(1, 12) + 0.5) * PERIOD_S)
+    rec = run_open_loop(configured_sim(), pl, PERIOD_S, lim, clock=clock, max_overrun_fraction=0.5,
+                        overrun_fault_count=10_000)
+    assert 0.10 < rec.overrun_fraction < 0.25
+    design, _ = dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a)
+    assert design.gain_m_per_s2_per_a == pytest.approx(clean.gain_m_per_s2_per_a, rel=0.02)
+    for e in (1e-3, 5e-3):
+        assert nct_at(design, e) == pytest.approx(nct_at(clean, e), rel=0.03), e
 
 
 def test_too_many_overruns_refuse_the_design():

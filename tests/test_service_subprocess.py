@@ -235,7 +235,9 @@ def test_client_cli_record_plot_and_bad_input_over_the_wire(tmp_path):
                              text=True, cwd=ROOT, env=env, timeout=60)
         assert out.returncode == 0, out.stderr
         d = np.load(npz)
-        assert int(d["gaps"]) == 0 and len(d["k"]) >= 0.4 / 400e-6 and np.all(np.diff(d["k"]) >= 1)
+        # no lost batch, and 0.5 s of loop time covered (by tick index: the core may skip
+        # periods on a busy machine, which leaves holes in k but loses no batch)
+        assert int(d["gaps"]) == 0 and d["k"][-1] - d["k"][0] >= 0.4 / 400e-6 and np.all(np.diff(d["k"]) >= 1)
         assert set("k t xr x e i late flags".split()) <= set(d.files)
         out = subprocess.run(NCTF + ["plot", str(npz)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
         assert out.returncode == 0 and npz.with_suffix(".png").stat().st_size > 10000

@@ -8,6 +8,7 @@
     stress   what clients can do to the loop, against an idle run (tools/bench_stress.py)
     auth     what CURVE authentication costs: round trips and telemetry with and without (tools/bench_auth.py)
     upload   what 100k-point trajectory uploads cost the core: skipped periods by cause (tools/bench_upload.py)
+    accept   the core's work to take one request from the channel: trajectories against a hold (tools/bench_accept.py)
 
 Medians over repeats measured in one run; the machine is shared and noisy.
 """
@@ -23,7 +24,7 @@ import time
 
 from controller.laws.base import LAW_NAMES
 
-WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth", "upload")
+WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth", "upload", "accept")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -109,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers",
                                      "tracking": "tools.bench_tracking", "stress": "tools.bench_stress",
-                                     "auth": "tools.bench_auth", "upload": "tools.bench_upload"}[args.what])
+                                     "auth": "tools.bench_auth", "upload": "tools.bench_upload",
+                                     "accept": "tools.bench_accept"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.rest)) or 0)

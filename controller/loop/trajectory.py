@@ -231,9 +231,12 @@ def spline_coefficients(points_m) -> "np.ndarray":
 
 
 def _darray(a):
-    """float64 numbers -> something that indexes as plain floats in the tick: for a
-    numpy array (the front-end's packed points, received without a copy), a 'd'
-    memoryview of its memory, zero-copy; for a list, an array('d')."""
+    """float64 numbers -> something that indexes as plain floats in the tick: a 'd'
+    memoryview (a trajectory slot in shared memory, controller.service.slots) as it is;
+    for a numpy array, a 'd' memoryview of its memory (no copy if contiguous float64);
+    for a list, an array('d')."""
+    if isinstance(a, memoryview) and a.format == "d":
+        return a
     if hasattr(a, "__array_interface__"):
         import numpy as np
         return memoryview(np.ascontiguousarray(a, dtype="=f8")).cast("B").cast("d")
@@ -246,9 +249,8 @@ class Buffered(Segment):
     then hold the last. The spline is computed here, when the trajectory is accepted."""
 
     def __init__(self, points_m: Sequence[float], dt_s: float, t0_s: float, coefficients=None) -> None:
-        # float64 arrays (the front-end's packed points and spline_coefficients) are
-        # copied at memcpy speed: accepting a 100,000-point trajectory costs the core
-        # ~1 ms, not the spline's computation
+        # from the front-end, points and coefficients are views into a trajectory slot
+        # (controller.service.slots): nothing is copied, accepting costs O(1)
         self.points = _darray(points_m)
         self.dt_s = float(dt_s)
         self.t0_s = float(t0_s)

@@ -12,7 +12,9 @@ holds no GIL, so the channel adds no Python thread to the core.
 
 Messages are multipart: [kind, ...] with kind one of the K_* bytes below; bodies
 are msgpack maps except tlm (the protocol's tlm payload, forwarded as is) and the
-fid (the front-end's opaque id of the client request).
+fid (the front-end's opaque id of the client request). A trajectory's points do not
+travel here: they are in a shared-memory slot next to the sockets
+(controller.service.slots), and the request names the slot.
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ from typing import Any, Iterable
 import msgpack
 import zmq
 
-K_REQ = b"req"     # front -> core: [K_REQ, fid, msgpack {cmd, id, args, blobs}, *blob frames]
+from controller.service.slots import TrajectorySlots
+
+K_REQ = b"req"     # front -> core: [K_REQ, fid, msgpack {cmd, id, args}]
 K_HB = b"hb"       # front -> core: [K_HB]            (the front-end is alive)
 K_REP = b"rep"     # core -> front: [K_REP, fid, msgpack reply, msgpack status]
 K_TLM = b"tlm"     # core -> front: [K_TLM, payload]  (protocol tlm payload, seq set by the core)
@@ -39,8 +43,12 @@ OUT_NAME = "core-out"
 
 
 def private_dir(base: str | None = None) -> Path:
-    """A fresh directory only this user can enter (0700) for the ipc sockets."""
+    """A fresh directory only this user can enter (0700) for the ipc sockets and the
+    trajectory slots: in $XDG_RUNTIME_DIR, else /dev/shm (both tmpfs: the slots are
+    memory, never written back to a disk), else the temporary directory."""
     root = base or os.environ.get("XDG_RUNTIME_DIR") or None
+    if root is None and os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK | os.X_OK):
+        root = "/dev/shm"
     d = Path(tempfile.mkdtemp(prefix="nctf-", dir=root))
     os.chmod(d, stat.S_IRWXU)
     return d
@@ -59,12 +67,14 @@ class CoreChannel:
     """The core's end. `recv()` never blocks; every `send_*` never blocks."""
 
     def __init__(self, runtime_dir: str | Path, out_hwm: int = 1000, in_hwm: int = 64,
-                 io_cpus: Iterable[int] = ()) -> None:
+                 io_cpus: Iterable[int] = (), trajectory_points_max: int = 0) -> None:
         """`io_cpus`: the CPUs zmq's I/O thread may run on (empty: any). The core passes
         every CPU but its own: the kernel here does not preempt (PREEMPT_NONE), so the
-        I/O thread's copy of a 3 MB trajectory on the loop's CPU delays the loop's
-        wake-up, whatever their priorities (docs/service.md)."""
+        I/O thread's work on the loop's CPU delays the loop's wake-up, whatever their
+        priorities (docs/service.md). `trajectory_points_max` > 0: create the trajectory
+        slots of that many points (`self.slots`)."""
         in_ep, out_ep = endpoints(runtime_dir)
+        self.slots = TrajectorySlots.create(runtime_dir, trajectory_points_max) if trajectory_points_max > 0 else None
         self.ctx = zmq.Context(io_threads=1)
         for cpu in io_cpus:                               # before the first socket starts the thread
             self.ctx.set(zmq.THREAD_AFFINITY_CPU_ADD, int(cpu))
@@ -84,11 +94,10 @@ class CoreChannel:
     def readable(self) -> bool:
         return bool(self.pull.getsockopt(zmq.EVENTS) & zmq.POLLIN)
 
-    def recv(self) -> list[Any] | None:
-        """One message as zmq Frames (no copy: a trajectory's points stay in the frame
-        they arrived in; `.bytes` copies, `.buffer` does not)."""
+    def recv(self) -> list[bytes] | None:
+        """One message (its frames), or None."""
         try:
-            return self.pull.recv_multipart(zmq.NOBLOCK, copy=False)
+            return self.pull.recv_multipart(zmq.NOBLOCK)
         except zmq.Again:
             return None
 
@@ -122,12 +131,16 @@ class CoreChannel:
         self.pull.close(0)
         self.push.close()
         self.ctx.term()
+        if self.slots is not None:
+            self.slots.close()
 
 
 class FrontChannel:
     """The front-end's end: connects to a core's runtime directory."""
 
     def __init__(self, runtime_dir: str | Path, ctx: zmq.Context, in_hwm: int = 64) -> None:
+        self.runtime_dir = Path(runtime_dir)
+        self._slots: TrajectorySlots | None = None
         in_ep, out_ep = endpoints(runtime_dir)
         self.push = ctx.socket(zmq.PUSH)
         self.push.setsockopt(zmq.SNDHWM, in_hwm)       # requests in flight to the core, at most
@@ -138,14 +151,20 @@ class FrontChannel:
         self.pull.setsockopt(zmq.LINGER, 0)
         self.pull.connect(out_ep)
 
-    def send_request(self, fid: bytes, body: dict[str, Any], blobs: tuple[bytes, ...] = ()) -> bool:
-        """False when the core's queue is full (the caller answers busy). `blobs` ride as
-        frames of their own after the body (packed arrays, named in body["blobs"])."""
+    def send_request(self, fid: bytes, body: dict[str, Any]) -> bool:
+        """False when the core's queue is full (the caller answers busy)."""
         try:
-            self.push.send_multipart((K_REQ, fid, _pack(body), *blobs), zmq.NOBLOCK)
+            self.push.send_multipart((K_REQ, fid, _pack(body)), zmq.NOBLOCK)
         except zmq.Again:
             return False
         return True
+
+    def slots(self) -> TrajectorySlots:
+        """The core's trajectory slots, mapped at the first use (the core made them
+        before it said `ready`). FileNotFoundError or slots.SlotError if not there."""
+        if self._slots is None:
+            self._slots = TrajectorySlots.open(self.runtime_dir)
+        return self._slots
 
     def heartbeat(self) -> None:
         try:
@@ -156,6 +175,8 @@ class FrontChannel:
     def close(self) -> None:
         self.push.close(0)
         self.pull.close(0)
+        if self._slots is not None:
+            self._slots.close()
 
 
 LAUNCHER_PID_ENV = "NCTF_LAUNCHER_PID"

@@ -23,8 +23,6 @@ import time
 import traceback
 from typing import Any
 
-import numpy as np
-
 from controller.deploy_config import DeployConfig, build_axis
 from controller.loop.recorder import FLAG_CODE_MASK, FLAG_CODE_SHIFT, FLAG_OVERRUN, Recorder
 from controller.loop.supervisor import Supervisor
@@ -34,6 +32,7 @@ from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import setup_realtime, undo_realtime
 from controller.service.build import build_feedforward, build_laws, ranges_of
 from controller.service.channel import K_REQ, CoreChannel
+from controller.service.slots import SlotError
 from controller.service import logs
 from controller.service import protocol as P
 from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
@@ -106,6 +105,8 @@ class Service:
         self._device_counters = getattr(self.axis, "counters", None)   # hw: bad frames, missed TPDO1s
         # the channel to the front-end (None: in-process)
         self.channel = channel
+        self.slots = getattr(channel, "slots", None)      # trajectory slots shared with the front-end
+        self.slot_tag_seen = 0                            # the tag of the last slot request (SlotBook)
         self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
         self._frontend_seen_ns = 0
         self.frontend_connected = False
@@ -141,6 +142,8 @@ class Service:
             "ticks_run": self.ticks_run, "overruns": sup.overruns, "skipped_ticks": self.skipped_ticks,
             "late_max_s": self.late_max_s, "compute_max_s": self.compute_max_s,
             "trajectory": type(seg).__name__.lower(), "trajectory_done": bool(seg.done(t_next)),
+            # for the front-end (controller.service.slots.SlotBook); not in a client's status
+            "slots": {"playing": getattr(seg, "slot", -1), "tag_seen": self.slot_tag_seen},
             "batch_ticks": self.batch_ticks, "batches": self.batches_local,
             "batches_sent": ch.sent[b"tlm"] if ch else 0,
             "batches_dropped": ch.dropped[b"tlm"] if ch else 0,       # by the core-to-front-end channel
@@ -321,20 +324,27 @@ class Service:
         return {"t0": t_next, "offset": off}
 
     def _trajectory(self, a: dict, t_next: float) -> dict[str, Any]:
+        slot = a.get("slot")
+        if slot is not None:                       # from the front-end: the tag is seen, whatever follows
+            self.slot_tag_seen = a.get("tag", 0)
         self._need_active("trajectory")
-        pts = a["points"]
-        if isinstance(pts, (bytes, memoryview)):   # from the front-end: packed, spline computed and checked
-            pts = np.frombuffer(pts, dtype="<f8")
-        self._check_jump("the first trajectory point is", float(pts[0]))
-        coeffs = a.get("spline")
-        if coeffs is None:                         # in-process: do the front-end's part here
+        if slot is not None:                       # points and spline in a shared slot, checked there
+            if self.slots is None:
+                raise P.ProtocolError(P.INTERNAL, "this core has no trajectory slots")
+            try:
+                pts, coeffs = self.slots.view(slot, a.get("tag"), a.get("n"), a.get("dt"))
+            except SlotError as exc:
+                raise P.ProtocolError(P.INTERNAL, str(exc)) from None
+            self._check_jump("the first trajectory point is", pts[0])
+        else:                                      # in-process: the points themselves; the front-end's part here
+            pts = a["points"]
+            self._check_jump("the first trajectory point is", float(pts[0]))
             coeffs = spline_coefficients(pts)[1:]
             why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], a["dt"])
             if why:
                 raise P.ProtocolError(P.OUT_OF_RANGE, why)
-        else:
-            coeffs = np.frombuffer(coeffs, dtype="<f8").reshape(3, -1)   # c1, c2, c3
         seg = Buffered(pts, a["dt"], t_next, coeffs)
+        seg.slot = -1 if slot is None else slot
         self.reference.set(seg)
         return {"t0": t_next, "duration_s": seg.n_last * seg.dt_s}
 
@@ -374,20 +384,16 @@ class Service:
                 self.frontend_connected = True
                 self.log.info("frontend_connected")
                 self._event("frontend_connected")
-            kind = frames[0].bytes
-            if kind != K_REQ or len(frames) < 3:
+            if frames[0] != K_REQ or len(frames) != 3:
                 continue                                     # a heartbeat (K_HB), or not for us
             try:
-                body = P.unpack(frames[2].bytes)
-                args = body.get("args") or {}
-                for name, frame in zip(body.get("blobs") or (), frames[3:]):
-                    args[name] = frame.buffer                # packed float64, not copied
-                req = P.Request(cmd=body["cmd"], id=body.get("id"), args=args)
+                body = P.unpack(frames[2])
+                req = P.Request(cmd=body["cmd"], id=body.get("id"), args=body.get("args") or {})
             except Exception as exc:  # noqa: BLE001 - the front-end sent something broken: refuse it, carry on
                 reply = P.error_reply(None, P.INTERNAL, f"core could not read a request: {type(exc).__name__}")
             else:
                 reply = self.execute_request(req)
-            ch.send_reply(frames[1].bytes, reply, self.status())
+            ch.send_reply(frames[1], reply, self.status())
 
     def _watch_frontend(self, now_ns: int) -> None:
         """The front-end is gone (no message or heartbeat for frontend_timeout_s): the
@@ -744,7 +750,8 @@ def core_main(argv: list[str] | None = None) -> int:
     cfg = deploy_config.load(args.config)
     _fixed_mmap_threshold()
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
-    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt))
+    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
+                     trajectory_points_max=cfg.commands.trajectory_points_max)
     writer = CoreLogWriter(ch, stream)
     log = structlog.wrap_logger(writer, processors=logs.PROCESSORS,
                                 wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[cfg.log.level]))

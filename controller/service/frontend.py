@@ -26,7 +26,6 @@ import sys
 import time
 from typing import Any
 
-import numpy as np
 import zmq
 
 from controller.loop.trajectory import spline_coefficients
@@ -34,6 +33,7 @@ from controller.service.build import build_feedforward, ranges_of
 from controller.service import auth as A
 from controller.service import channel as C
 from controller.service import protocol as P
+from controller.service.slots import SlotBook, SlotError
 from hal.errors import NctfError
 
 EXIT_CORE_LOST = 3
@@ -80,6 +80,7 @@ class FrontEnd:
         self.core_seen_s = 0.0
         self.core_ever_seen = False
         self.pending: dict[bytes, tuple] = {}     # fid -> (envelope, sent at, cmd, id, (principal, address))
+        self.slot_book = SlotBook()              # which trajectory slot is free to write
         self._fids = itertools.count(1)
         self.clients: dict[bytes, TokenBucket] = {}
         self.subscriptions = 0
@@ -220,10 +221,17 @@ class FrontEnd:
                                                         f"at most [zmq] pending_max = {self.z.pending_max}"))
             return
         args = dict(req.args)
+        slot = None
         if cmd == "trajectory":
+            slot = self.slot_book.free_slot(now_s)
+            if slot is None:
+                self.counters["busy"] += 1
+                self._count(who, "busy")
+                self._reply(env, P.error_reply(rid, P.BUSY, "a trajectory upload is still with the core"))
+                return
             # the costly part of a trajectory is done here, not in the core: the spline
             # (controller.loop.trajectory) and the check that the amplifier can follow it
-            pts = args["points"]
+            pts = args.pop("points")
             coeffs = spline_coefficients(pts)[1:]         # c1, c2, c3 (c0 is the points)
             why = self.feasibility.check_spline(coeffs[0], coeffs[1], coeffs[2], args["dt"])
             if why:
@@ -231,22 +239,25 @@ class FrontEnd:
                 self._audit(who, address, cmd, rid, P.OUT_OF_RANGE, why)
                 self._reply(env, P.error_reply(rid, P.OUT_OF_RANGE, why))
                 return
-            blobs = (np.ascontiguousarray(pts, dtype="<f8"), np.ascontiguousarray(coeffs, dtype="<f8"))
-            del args["points"]
-        else:
-            blobs = ()
-        if not self._forward(env, P.Request(cmd=cmd, id=req.id, args=args), blobs, now_s, (who, address)):
+            try:                                          # into the shared slot the core does not play
+                tag = self.core.slots().write(slot, pts, coeffs, args["dt"])
+            except (OSError, SlotError) as exc:
+                self.log.error("trajectory_slots_unavailable", error=str(exc))
+                self._reply(env, P.error_reply(rid, P.INTERNAL, f"no trajectory slots from the core: {exc}"))
+                return
+            args.update(slot=slot, tag=tag, n=len(pts))
+        if not self._forward(env, P.Request(cmd=cmd, id=req.id, args=args), now_s, (who, address)):
             self.counters["busy"] += 1
             self._count(who, "busy")
             self._reply(env, P.error_reply(rid, P.BUSY, "the core's request queue is full"))
+        elif slot is not None:
+            self.slot_book.sent(slot, args["tag"], now_s)
 
-    def _forward(self, env: list[bytes], req: P.Request, blobs: tuple, now_s: float,
+    def _forward(self, env: list[bytes], req: P.Request, now_s: float,
                  who: tuple[A.Principal | None, str]) -> bool:
         fid = next(self._fids).to_bytes(8, "little")
         body = {"cmd": req.cmd, "id": req.id, "args": req.args}
-        if blobs:
-            body["blobs"] = ["points", "spline"]
-        if not self.core.send_request(fid, body, blobs):
+        if not self.core.send_request(fid, body):
             return False
         self.counters["forwarded"] += 1
         self.pending[fid] = (env, now_s, req.cmd, req.id, who)
@@ -295,8 +306,7 @@ class FrontEnd:
                          stop=moving)
         self.publish_event({"kind": "control", "event": "lost", "holder": holder.name, "reason": reason,
                             "t": now_s})
-        if moving and not self._forward(INTERNAL_ENV, P.Request(cmd="stop", id=f"lease:{holder.name}"), (),
-                                        now_s, (holder, "front-end")):
+        if moving and not self._forward(INTERNAL_ENV, P.Request(cmd="stop", id=f"lease:{holder.name}"), now_s, (holder, "front-end")):
             self.log.error("safe_stop_not_sent", detail="the core's request queue is full")
 
     # -- audit ------------------------------------------------------------------------------------
@@ -316,6 +326,7 @@ class FrontEnd:
 
     def status_reply(self, who: A.Principal | None = None, now_s: float | None = None) -> dict[str, Any]:
         out = dict(self.status)
+        out.pop("slots", None)                        # the core's word to the front-end (SlotBook)
         out["frontend"] = {**self.counters, "pending": len(self.pending), "clients": len(self.clients),
                            "subscriptions": self.subscriptions}
         out["control"] = self.control.describe(who, time.monotonic() if now_s is None else now_s)
@@ -349,6 +360,7 @@ class FrontEnd:
             self._publish(P.TOPIC_TLM, frames[1])
         elif kind == C.K_REP:
             self.status = P.unpack(frames[3])
+            self.slot_book.from_status(self.status)
             self.core_ever_seen = True
             p = self.pending.pop(frames[1], None)
             if p is not None:
@@ -361,6 +373,7 @@ class FrontEnd:
                     self._reply(env, reply)
         elif kind == C.K_STA:
             self.status = P.unpack(frames[1])
+            self.slot_book.from_status(self.status)
             self.core_ever_seen = True         # ready: a full status is here
         elif kind == C.K_EVT:
             self.publish_event(P.unpack(frames[1]))
