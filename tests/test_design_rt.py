@@ -263,9 +263,14 @@ def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 6) -> s
     time (the emulator is a process too, and starves on a loaded 2-core machine): repeat it (the refusal itself is the tool's
     correct answer; on a busy shared CI machine a process is stalled for tens of ms now
     and then). The table is moved back to the start between tries; any other failure
-    fails at once."""
+    fails at once. The skipped-ticks limit is raised from 3 % to 20 %: with a CPU hog on
+    this VM all of 6 tries skipped 3.9 % or more (2026-12-17), and the design's K and NCT,
+    which the test asserts, do not depend on it (the drive holds the current over a gap,
+    the record says so, and the stage moves on meanwhile: 16 % skipped gives the same
+    design, test_a_record_with_many_skipped_ticks_gives_the_same_design)."""
     for _ in range(tries):
-        r = subprocess.run(design_cmd(emulator, out), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        r = subprocess.run(design_cmd(emulator, out) + ["--max-overrun-fraction", "0.2"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
         stalled = ("device stall" in r.stderr or "Rerun on a quieter machine" in r.stderr
                    or "no frame within the timeout" in r.stderr)   # the emulator process starved of CPU
         if r.returncode == 0 or not stalled:

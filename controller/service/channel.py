@@ -36,7 +36,7 @@ K_REP = b"rep"     # core -> front: [K_REP, fid, msgpack reply, msgpack status]
 K_TLM = b"tlm"     # core -> front: [K_TLM, payload]  (protocol tlm payload, seq set by the core)
 K_EVT = b"evt"     # core -> front: [K_EVT, msgpack {kind, t, ...}]
 K_STA = b"sta"     # core -> front: [K_STA, msgpack status]
-K_LOG = b"log"     # core -> front: [K_LOG, one JSON log line]
+K_LOG = b"log"     # core -> front: [K_LOG, one log line, msgpack (logs.CORE_PROCESSORS)]
 
 IN_NAME = "core-in"
 OUT_NAME = "core-out"
@@ -122,8 +122,8 @@ class CoreChannel:
     def send_status(self, status: dict[str, Any]) -> bool:
         return self._send(K_STA, (_pack(status),))
 
-    def send_log(self, line: str) -> bool:
-        return self._send(K_LOG, (line.encode("utf-8", "replace"),))
+    def send_log(self, packed: bytes) -> bool:
+        return self._send(K_LOG, (packed,))
 
     def close(self, linger_ms: int = 1000) -> None:
         """Close; what is queued gets `linger_ms` to reach the front-end."""

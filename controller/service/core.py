@@ -675,22 +675,24 @@ def _loggable(args: dict[str, Any]) -> dict[str, Any]:
 
 
 class CoreLogWriter:
-    """structlog's logger for the core process: while the loop runs, each JSON line goes
-    to the front-end through the channel (NOBLOCK; a full channel drops the line and
-    counts it), so a stalled stderr or log file never stalls the tick. Before and after
-    the loop, and when no front-end takes the line then, it is written to `stream`."""
+    """structlog's logger for the core process: while the loop runs, each line goes, packed
+    (logs.CORE_PROCESSORS), to the front-end through the channel, which renders and writes
+    it (NOBLOCK; a full channel drops the line and counts it), so a stalled stderr or log
+    file never stalls the tick. Before and after the loop, and when no front-end takes
+    the line then, it is rendered here and written to `stream`."""
 
     def __init__(self, channel: CoreChannel, stream: Any) -> None:
         self.channel = channel
         self.stream = stream
         self.service: Service | None = None
 
-    def msg(self, message: str) -> None:
+    def msg(self, message: bytes) -> None:
+        """`message`: one line packed by logs.CORE_PROCESSORS (the front-end renders it)."""
         if self.channel.send_log(message):
             return
         svc = self.service
         if svc is None or not svc.in_loop:
-            self.stream.write(message + "\n")
+            self.stream.write(logs.render_packed(message) + "\n")
             self.stream.flush()
 
     log = debug = info = warn = warning = error = critical = exception = fatal = msg
@@ -753,7 +755,7 @@ def core_main(argv: list[str] | None = None) -> int:
     ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
                      trajectory_points_max=cfg.commands.trajectory_points_max)
     writer = CoreLogWriter(ch, stream)
-    log = structlog.wrap_logger(writer, processors=logs.PROCESSORS,
+    log = structlog.wrap_logger(writer, processors=logs.CORE_PROCESSORS,
                                 wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[cfg.log.level]))
     log = log.bind(process="core")
     try:

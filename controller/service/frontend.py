@@ -32,6 +32,7 @@ from controller.loop.trajectory import spline_coefficients
 from controller.service.build import build_feedforward, ranges_of
 from controller.service import auth as A
 from controller.service import channel as C
+from controller.service import logs
 from controller.service import protocol as P
 from controller.service.slots import SlotBook, SlotError
 from hal.errors import NctfError
@@ -380,7 +381,7 @@ class FrontEnd:
         elif kind == C.K_LOG:
             self.counters["core_logs"] += 1
             if self.log_stream is not None:
-                self.log_stream.write(frames[1].decode("utf-8", "replace") + "\n")
+                self.log_stream.write(logs.render_packed(frames[1]) + "\n")
                 self.log_stream.flush()
 
     # -- subscriptions ------------------------------------------------------------------------------
@@ -519,7 +520,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     C.die_with_parent()
     from controller import deploy_config
-    from controller.service import logs
     cfg = deploy_config.load(args.config)
     z = dataclasses.replace(cfg.zmq, command=args.command or cfg.zmq.command,
                             telemetry=args.telemetry or cfg.zmq.telemetry)
