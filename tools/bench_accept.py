@@ -22,9 +22,8 @@ from controller import deploy_config
 from controller.loop.trajectory import spline_coefficients
 from controller.rt.clock import VirtualClock
 from controller.service import channel as C
-from controller.service import logs
 from controller.service import protocol as P
-from controller.service.core import Service
+from controller.service.core import Service, core_logger
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _service(runtime_dir: Path, points_max: int) -> tuple[Service, C.CoreChannel]:
     cfg = deploy_config.load(str(ROOT / "config" / "sim.toml"))
     ch = C.CoreChannel(runtime_dir, trajectory_points_max=points_max)
-    svc = Service(cfg, clock=VirtualClock(), channel=ch, log=logs.logger_to(io.StringIO()))
+    writer, log = core_logger(ch, io.StringIO(), "info")        # as the core logs: packed into the channel
+    svc = Service(cfg, clock=VirtualClock(), channel=ch, log=log)
+    writer.service = svc
     return svc, ch
 
 
@@ -50,7 +51,7 @@ def _one(svc: Service, ch: C.CoreChannel, front: C.FrontChannel, body: dict) -> 
     svc._poll_channel(svc.clock.now_ns())
     dt_us = (time.perf_counter_ns() - t0) * 1e-3
     reply = None
-    while front.pull.poll(1000):
+    while front.pull.poll(1000):                # the reply (logs and events before it are dropped)
         frames = front.pull.recv_multipart()
         if frames[0] == C.K_REP:
             reply = P.unpack(frames[2])

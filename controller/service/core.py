@@ -698,6 +698,15 @@ class CoreLogWriter:
     log = debug = info = warn = warning = error = critical = exception = fatal = msg
 
 
+def core_logger(ch: CoreChannel, stream: Any, level: str) -> tuple[CoreLogWriter, Any]:
+    """The core process's logger: lines packed into the channel (CoreLogWriter)."""
+    import structlog
+    writer = CoreLogWriter(ch, stream)
+    log = structlog.wrap_logger(writer, processors=logs.CORE_PROCESSORS,
+                                wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[level]))
+    return writer, log.bind(process="core")
+
+
 def wait_for_frontend(ch: CoreChannel, timeout_s: float, stopped: Any = lambda: False) -> bool:
     """Before the loop starts: wait until the front-end is connected (its heartbeat),
     or a stop is asked for."""
@@ -734,8 +743,6 @@ def core_main(argv: list[str] | None = None) -> int:
     import argparse
     import sys
 
-    import structlog
-
     from controller import deploy_config
     ap = argparse.ArgumentParser(prog="nctf-core")
     ap.add_argument("--config", required=True)
@@ -754,10 +761,7 @@ def core_main(argv: list[str] | None = None) -> int:
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
     ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
                      trajectory_points_max=cfg.commands.trajectory_points_max)
-    writer = CoreLogWriter(ch, stream)
-    log = structlog.wrap_logger(writer, processors=logs.CORE_PROCESSORS,
-                                wrapper_class=structlog.make_filtering_bound_logger(logs.LEVELS[cfg.log.level]))
-    log = log.bind(process="core")
+    writer, log = core_logger(ch, stream, cfg.log.level)
     try:
         svc = Service(cfg, realtime=not args.no_rt, channel=ch, log=log)
     except Exception as exc:  # noqa: BLE001 - start-up failure: say why, exit non-zero
