@@ -305,3 +305,25 @@ def test_normal_exit_leaves_the_axis_disabled():
     assert h.svc.axis.stage.applied_current_a == 0.0
     # every tick is in exactly one (possibly short, final) batch
     assert h.svc.batch_start == h.svc.recorder.count == 205
+
+
+def test_after_phase_work_waits_in_a_late_period_at_most_eight_in_a_row():
+    """A tick that ends with less than half the period left (here: woken 0.6 T late, not
+    a skip) leaves the telemetry batch, the status and the commands to the next period,
+    at most 8 periods in a row: 20 late periods in a row are 8 deferred, one done, 8
+    deferred, one done, 2 deferred. Nothing is lost: the batches catch up after."""
+    h = Harness()
+    h.ticks(100)
+    svc, clock = h.svc, h.clock
+    T = svc.period_s
+    d0, b0, s0, c0 = svc.deferred_periods, svc.batches_local, svc.batch_start, svc.recorder.count
+    for w in range(clock._waits, clock._waits + 20):
+        clock.add_lateness(w, 0.6 * T)
+    h.ticks(20)
+    assert svc.deferred_periods - d0 == 18
+    assert svc.skipped_ticks == 0 and svc.supervisor.overruns == 0     # late, never skipped
+    h.ticks(200)
+    assert svc.deferred_periods - d0 == 18
+    rec, B = svc.recorder, svc.batch_ticks
+    assert rec.count - c0 == 220 and rec.count - svc.batch_start < B        # every full batch closed
+    assert svc.batch_start - s0 == (svc.batches_local - b0) * B             # each of B ticks, none lost

@@ -40,6 +40,9 @@ from hal.interfaces import ACTIVE, FAULT, Axis
 
 #: what an overrun came from (Service._note_cause)
 OVERRUN_CAUSES = ("wake", "read", "tick", "after")
+# after-phase work (telemetry batch, status, commands) waits for the next period when this
+# one has less than half of it left, at most this many periods in a row (_loop)
+MAX_DEFER_PERIODS = 8
 
 EXIT_OK = 0
 EXIT_TICK_EXCEPTION = 70   # EX_SOFTWARE
@@ -98,6 +101,7 @@ class Service:
         self.compute_max_s = 0.0
         self.max_stall_ticks = max(1, int(cfg.rt.max_stall_s / self.period_s))
         self.stalls = 0
+        self.deferred_periods = 0     # periods whose after-phase waited for the next (_loop)
         self.wake_late_max_ns = 0     # the latest wake-up seen, before the skip [ns]
         # what each overrun came from (status "overrun_causes"): cause -> [overruns,
         # skipped periods, longest part ns]; see _note_cause
@@ -152,7 +156,7 @@ class Service:
             "logs_dropped": ch.dropped[b"log"] if ch else 0,
             "overrun_causes": {c: list(v) for c, v in self.overrun_causes.items()},
             "device_counters": self._device_counters() if self._device_counters is not None else {},
-            "stalls": self.stalls, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
+            "stalls": self.stalls, "deferred_periods": self.deferred_periods, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
             "frontend_losses": self.frontend_losses,
             "requests": self.requests,
             "uptime_s": time.time() - self.started_unix_s,
@@ -484,6 +488,11 @@ class Service:
         note_cause = self._note_cause
         t_tick_end = t_idle = now_ns()
         prev_read = prev_tick = 0
+        half_T = T // 2
+        max_defer = MAX_DEFER_PERIODS
+        deferred = 0
+        next_sta = n_run + sta_every
+        next_summary = n_run + summary_every
         while not self.stop_requested and n_run != limit:
             deadline = t0 + k * T
             t_idle = now_ns()                 # the previous period's work ends here
@@ -530,6 +539,14 @@ class Service:
             self._k_next = k
             if sup.fault_code != self._last_state[1]:
                 self._check_state_change()
+            # the rest can wait a period: not in one that has less than half of it left
+            # (a tick run late, after a skip), where it would make the next one late too
+            # and start a cascade of skips; at most max_defer periods in a row
+            if t_tick_end - deadline > half_T and deferred < max_defer:
+                deferred += 1
+                self.deferred_periods += 1
+                continue
+            deferred = 0
             if rec.count - self.batch_start >= B:
                 self._close_batch(B)
             if ref.retired is not None:          # a trajectory replaced last period: free it now
@@ -537,11 +554,14 @@ class Service:
             if readable is not None:
                 if readable():
                     self._poll_channel(now)
-                if n_run % sta_every == 0:
+                if n_run >= next_sta:
+                    next_sta = n_run + sta_every
                     ch.send_status(self.status())
                     self._watch_frontend(now)
-            if n_run % summary_every == 0 and self._summary_overruns:
-                self._overrun_summary()
+            if n_run >= next_summary:
+                next_summary = n_run + summary_every
+                if self._summary_overruns:
+                    self._overrun_summary()
 
     def _note_cause(self, now: int, deadline: int, t_idle: int, read_ns: int, tick_ns: int, after_ns: int,
                     skipped: int) -> None:
