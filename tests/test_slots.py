@@ -126,7 +126,7 @@ def test_the_core_plays_a_slot_in_place_and_refuses_a_stale_request(tmp_path):
     front = C.FrontChannel(d, ctx)
     h = Harness()
     svc = h.svc
-    svc.channel, svc.slots = ch, ch.slots
+    svc.channel = ch
     try:
         h.ticks(10)
         h.cmd("enable")

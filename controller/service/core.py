@@ -109,7 +109,6 @@ class Service:
         self._device_counters = getattr(self.axis, "counters", None)   # hw: bad frames, missed TPDO1s
         # the channel to the front-end (None: in-process)
         self.channel = channel
-        self.slots = getattr(channel, "slots", None)      # trajectory slots shared with the front-end
         self.slot_tag_seen = 0                            # the tag of the last slot request (SlotBook)
         self.frontend_timeout_ns = int(cfg.rt.frontend_timeout_s * 1e9)
         self._frontend_seen_ns = 0
@@ -333,10 +332,11 @@ class Service:
             self.slot_tag_seen = a.get("tag", 0)
         self._need_active("trajectory")
         if slot is not None:                       # points and spline in a shared slot, checked there
-            if self.slots is None:
+            slots = self.channel.slots if self.channel is not None else None
+            if slots is None:
                 raise P.ProtocolError(P.INTERNAL, "this core has no trajectory slots")
             try:
-                pts, coeffs = self.slots.view(slot, a.get("tag"), a.get("n"), a.get("dt"))
+                pts, coeffs = slots.view(slot, a.get("tag"), a.get("n"), a.get("dt"))
             except SlotError as exc:
                 raise P.ProtocolError(P.INTERNAL, str(exc)) from None
             self._check_jump("the first trajectory point is", pts[0])

@@ -307,7 +307,8 @@ class FrontEnd:
                          stop=moving)
         self.publish_event({"kind": "control", "event": "lost", "holder": holder.name, "reason": reason,
                             "t": now_s})
-        if moving and not self._forward(INTERNAL_ENV, P.Request(cmd="stop", id=f"lease:{holder.name}"), now_s, (holder, "front-end")):
+        if moving and not self._forward(INTERNAL_ENV, P.Request(cmd="stop", id=f"lease:{holder.name}"), now_s,
+                                        (holder, "front-end")):
             self.log.error("safe_stop_not_sent", detail="the core's request queue is full")
 
     # -- audit ------------------------------------------------------------------------------------

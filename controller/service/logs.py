@@ -63,7 +63,6 @@ PROCESSORS = [structlog.processors.add_log_level, structlog.processors.TimeStamp
               structlog.processors.format_exc_info, structlog.processors.JSONRenderer(default=_default)]
 
 
-
 # -- the core's log lines: packed in the core, rendered by the front-end -------------------------
 def _unix_time(_logger: Any, _name: str, event: dict[str, Any]) -> dict[str, Any]:
     event["ts"] = time.time()

@@ -14,7 +14,7 @@ by both processes:
 The front-end writes a slot the core does not play (the core's status says which one
 it plays), the slot's tag last, then sends the request {slot, tag, n, dt}. The core
 checks the slot's header against the request (O(1)) and plays the slot in place, so
-accepting 100,000 points costs it what a step costs: no megabytes through a socket,
+accepting 100,000 points costs it what 1,000 cost: no megabytes through a socket,
 no copy, nothing to free when the trajectory is replaced. The front-end has one
 upload with the core at a time (a second is answered `busy`), so of two slots one is
 always free to write. Tags are random 63-bit numbers, so a request left in the
