@@ -13,6 +13,7 @@ CiA 301: 0x1000/0x1018 identity, 0x1005 SYNC, 0x1006 cycle, 0x1016/0x1017 heartb
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import time
@@ -290,20 +291,32 @@ def connect(cfg: AmplifierConfig, device: str, bus: Any, eds: Any) -> tuple[Any,
     net.connect()
     node = canopen.RemoteNode(cfg.node_id, eds if eds is not None else canopen.ObjectDictionary())
     node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
-    node.sdo.MAX_RETRIES = 0
+    # one attempt per request; wait_for_sdo does the retrying, bounded by boot_timeout_s.
+    # canopen counts MAX_RETRIES down to zero after each failure: 0 would never reach it
+    # and retry forever (a drive that is off or on another node id hung start-up)
+    node.sdo.MAX_RETRIES = 1
     net.add_node(node)
     return net, node
 
 
 def wait_for_sdo(sdo: Sdo, timeout_s: float) -> int:
-    """A booting drive answers nothing: retry 0x1000 until it does (CiA 301 boot-up)."""
+    """A booting drive answers nothing: retry 0x1000 until it does (CiA 301 boot-up).
+    The timeouts on the way are expected, so canopen's own lines for them ("No SDO
+    response received", "Transfer aborted by client") are held back; the last one is
+    the HalError that names the object and the node id."""
     end = time.monotonic() + timeout_s
-    while True:
-        try:
-            return sdo.read(f.OD_DEVICE_TYPE)
-        except HalError:
-            if time.monotonic() >= end:
-                raise
+    log = logging.getLogger("canopen.sdo.client")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        while True:
+            try:
+                return sdo.read(f.OD_DEVICE_TYPE)
+            except HalError:
+                if time.monotonic() >= end:
+                    raise
+    finally:
+        log.setLevel(level)
 
 
 def read_identity(sdo: Sdo, rep: DriveReport) -> None:

@@ -357,6 +357,30 @@ def test_identity_mismatch_is_refused(drive_factory):
     amp.close()
 
 
+def test_no_drive_on_the_bus_is_refused_after_the_boot_timeout_not_a_hang():
+    """A drive that is off, or on another node id, never answers: start-up gives up
+    after boot_timeout_s with a HalError naming the object and the node id. (canopen
+    counts MAX_RETRIES down to zero: set to 0, it retried forever.)"""
+    cfg = amp_cfg(f"nctf-402-nobody-{next(_channels)}", node_id=5, sdo_timeout_s=0.1, boot_timeout_s=0.5)
+    out: list = []
+
+    def attempt():
+        try:
+            Amplifier(cfg).configure(PERIOD_S)
+            out.append(None)
+        except HalError as exc:
+            out.append(exc)
+
+    t = threading.Thread(target=attempt, daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    t.join(30.0)
+    assert not t.is_alive(), "start-up against an empty bus did not return within 30 s"
+    assert isinstance(out[0], HalError), out
+    assert "0x1000" in str(out[0]) and "node id 5" in str(out[0]), str(out[0])
+    assert time.monotonic() - t0 >= cfg.boot_timeout_s      # it did wait for a booting drive
+
+
 def test_drive_without_remote_bit_is_refused(drive_factory):
     drive, ch = drive_factory(remote=False)
     amp = Amplifier(amp_cfg(ch))

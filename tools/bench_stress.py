@@ -397,8 +397,9 @@ def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3
 
 
 def summarise(rows: list[dict], backend: str) -> list[dict]:
-    """Per case: each run's skipped periods against the mean of the idle runs right
-    before and after it ((case + 1) / (idle + 1)); the median ratio and its range.
+    """Per case: each run's skipped periods per second against the mean of the idle
+    runs right before and after it ((case + 1) / (idle + 1), each over its own length);
+    the median ratio and its range.
     The idle runs get the same treatment (each against its two neighbours): the
     spread that the method itself shows with no load at all."""
     runs = [r for r in rows if r["backend"] == backend and r["case"] != "exit"]
@@ -417,8 +418,12 @@ def summarise(rows: list[dict], backend: str) -> list[dict]:
             if not nb:
                 continue
             base = sum(x["skipped"] for x in nb) / len(nb)
+            base_s = sum(x["seconds"] for x in nb) / len(nb)
             baselines.append(base)
-            ratios.append((r["skipped"] + 1) / (base + 1))
+            # per second: a case can run a little longer than `seconds` (replies drained,
+            # 200k subscriptions sent: up to 7 % on the emulated stack), which counts would
+            # charge to the case
+            ratios.append(((r["skipped"] + 1) / r["seconds"]) / ((base + 1) / base_s))
         causes = {c: sum(r["causes"][c][1] for r in mine) for c in mine[0]["causes"]}
         devices = {k: sum(r.get("devices", {}).get(k, 0) for r in mine) for k in mine[0].get("devices", {})}
         summ = {"backend": backend, "case": name, "runs": len(mine), "skipped": [r["skipped"] for r in mine],
