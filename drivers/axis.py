@@ -23,7 +23,7 @@ from drivers.amplifier import D_BUS, D_LOST, Amplifier
 from drivers.amplifier import D_CLOSED as D_AMP_CLOSED
 from drivers.config import HwConfig, hw_config
 from drivers.interferometer import D_CLOSED as D_IFM_CLOSED
-from drivers.interferometer import D_IO, Interferometer
+from drivers.interferometer import D_EOF, D_IO, Interferometer
 from drivers import cia402_framing as f
 from hal.errors import FAULT_NONE, HalError
 from hal.interfaces import ACTIVE, UNCONFIGURED, Axis
@@ -130,7 +130,7 @@ class HwAxis(Axis):
             acode = amp.finish()
         if icode != FAULT_NONE:
             self.set_fault(icode, ifm.detail)
-            if ifm.detail is D_IO or ifm.detail is D_IFM_CLOSED:
+            if ifm.detail is D_IO or ifm.detail is D_EOF or ifm.detail is D_IFM_CLOSED:
                 self.note_lost(icode, ifm.detail)
         if acode != FAULT_NONE:
             self.set_fault(acode, amp.detail)

@@ -13,6 +13,8 @@ import array
 import fcntl
 import os
 import select
+import socket
+import stat
 import termios
 import time
 
@@ -36,6 +38,7 @@ D_OVERFLOW = "interferometer: count overflow"
 D_NO_REF = "interferometer: reference not set"
 D_IO = "interferometer: serial I/O error"
 D_CLOSED = "interferometer: port not open"
+D_EOF = "interferometer: the link closed (end of file)"
 
 _NO_ERR = 0
 _E_TIMEOUT = 1
@@ -114,6 +117,14 @@ class Interferometer:
             ser.close()
             raise HalError("the port has no file descriptor (URL handlers like loop:// cannot serve the loop)",
                            device=self.device) from None
+        if stat.S_ISSOCK(os.fstat(fd).st_mode):
+            # socket:// (a serial device server's raw TCP mode, or the emulator's): the
+            # one-byte trigger must leave at once, not wait for the last frame's ACK (Nagle)
+            s = socket.socket(fileno=os.dup(fd))
+            try:
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            finally:
+                s.close()
         self._ser, self._fd = ser, fd
         self._rl = [fd]
         self.resync()
@@ -309,10 +320,17 @@ class Interferometer:
         p = self._parser
         try:
             self._iov[0] = p.tail()
-            p.commit(os.readv(self._fd, self._iov))
+            n = os.readv(self._fd, self._iov)
         except OSError:
             self._io_error()
             return
+        if n == 0:
+            # readable with nothing to read: the other end closed (a TCP link, a pty
+            # whose emulator died); a fault now, not a timeout per tick until the tolerance
+            self._io_error()
+            self.detail = D_EOF
+            return
+        p.commit(n)
         self._take()
 
     def _take(self) -> None:

@@ -38,6 +38,9 @@ from sim_backend.socketcand_server import SocketcandClient
 @dataclass(frozen=True)
 class EmulatorConfig:
     pty_link: str = field(default="/tmp/nctf-interferometer", metadata=rng(doc="symlink to the pty slave ('' = none)"))
+    serial_tcp_host: str = field(default="127.0.0.1", metadata=rng(doc="the board on raw TCP too: address (loopback only)"))
+    serial_tcp_port: int = field(default=-1, metadata=rng(-1, 65535, "the board on raw TCP too, as a serial device "
+                                                          "server's raw mode (pyserial socket://): -1 = off, 0 = any free"))
     identity: str = field(default="NCTF-EMU interferometer axis board v1", metadata=rng(doc="answer to 'I'"))
     can_host: str = field(default="127.0.0.1", metadata=rng(doc="socketcand server address (loopback only)"))
     can_port: int = field(default=29536, metadata=rng(0, 65535, "socketcand server port (0 = any free)"))
@@ -84,6 +87,7 @@ class Emulator:
         self.params = params = params or StageParams()
         _loopback_only(cfg.can_host, "can_host")
         _loopback_only(cfg.control_host, "control_host")
+        _loopback_only(cfg.serial_tcp_host, "serial_tcp_host")
         if plant is None:
             from sim_backend.plant import FrictionStage
             plant = FrictionStage(params, cfg.period_s, seed=cfg.seed)
@@ -109,7 +113,11 @@ class Emulator:
         self._master, self._slave = pty.openpty()
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
-        self._pty_rl = [self._master]
+        # the board's links: the pty master, and the TCP client when serial_tcp_port is on;
+        # the board answers on the link that spoke last (one board, one client at a time)
+        self._serial_fds = [self._master]
+        self._serial_out = self._master
+        self._serial_conn: socket.socket | None = None
         self.pty_path = os.ttyname(self._slave)
         self.pty_link = ""
         if cfg.pty_link:
@@ -124,9 +132,16 @@ class Emulator:
         self._ctl_srv = self._listen(cfg.control_host, cfg.control_port, "fault-injection")
         self.can_port = self._can_srv.getsockname()[1]
         self.control_port = self._ctl_srv.getsockname()[1]
+        self._serial_srv: socket.socket | None = None
+        self.serial_tcp_port = -1
+        if cfg.serial_tcp_port >= 0:
+            self._serial_srv = self._listen(cfg.serial_tcp_host, cfg.serial_tcp_port, "serial TCP")
+            self.serial_tcp_port = self._serial_srv.getsockname()[1]
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
-        self._sel.register(self._master, selectors.EVENT_READ, "pty")
+        self._sel.register(self._master, selectors.EVENT_READ, "serial")
+        if self._serial_srv is not None:
+            self._sel.register(self._serial_srv, selectors.EVENT_READ, "serial_srv")
         self._sel.register(self._can_srv, selectors.EVENT_READ, "can_srv")
         self._sel.register(self._ctl_srv, selectors.EVENT_READ, "ctl_srv")
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
@@ -153,14 +168,17 @@ class Emulator:
 
     # -- outputs -----------------------------------------------------------------------------------
     def _emit_serial(self, data: bytes, delay_s: float) -> None:
+        fd = self._serial_out
         if delay_s > 0.0:
-            self._at(time.monotonic() + delay_s, lambda: self._write_pty(data))
+            self._at(time.monotonic() + delay_s, lambda: self._write_serial(fd, data))
         else:
-            self._write_pty(data)
+            self._write_serial(fd, data)
 
-    def _write_pty(self, data: bytes) -> None:
+    def _write_serial(self, fd: int, data: bytes) -> None:
+        if fd not in self._serial_fds:
+            return     # that TCP client left before the frame was due
         try:
-            os.write(self._master, data)
+            os.write(fd, data)
         except OSError:
             pass   # nobody reading and the buffer full: the line drops it
 
@@ -186,14 +204,33 @@ class Emulator:
 
     def _handle(self, key: selectors.SelectorKey) -> None:
         tag = key.data
-        if tag == "pty":
+        if tag == "serial":
+            fd = key.fd
             try:
-                data = os.read(self._master, 4096)
+                data = os.read(fd, 4096)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
+                data = b"" if fd != self._master else None
+            if data is None:
                 return
+            if not data:
+                if fd != self._master:
+                    self._drop_serial_conn()        # the TCP client left
+                return
+            self._serial_out = fd
             self.board.on_bytes(data, time.monotonic())
+        elif tag == "serial_srv":
+            try:
+                sock, _ = self._serial_srv.accept()
+            except BlockingIOError:
+                return
+            self._drop_serial_conn()                # one client, as a device server's raw mode
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setblocking(False)
+            self._serial_conn = sock
+            self._serial_fds.append(sock.fileno())
+            self._sel.register(sock, selectors.EVENT_READ, "serial")
         elif tag == "can_srv":
             try:
                 sock, _ = self._can_srv.accept()
@@ -221,6 +258,21 @@ class Emulator:
             tag.on_readable()
             if tag.closed:
                 self._drop_can_client(tag)
+
+    def _drop_serial_conn(self) -> None:
+        sock, self._serial_conn = self._serial_conn, None
+        if sock is None:
+            return
+        fd = sock.fileno()
+        if fd in self._serial_fds:
+            self._serial_fds.remove(fd)
+        if self._serial_out == fd:
+            self._serial_out = self._master
+        try:
+            self._sel.unregister(sock)
+        except (KeyError, ValueError):
+            pass
+        sock.close()
 
     def _drop_can_client(self, client: SocketcandClient) -> None:
         try:
@@ -324,6 +376,8 @@ class Emulator:
 
     def endpoints(self) -> dict[str, Any]:
         return {"pty": self.pty_path, "pty_link": self.pty_link,
+                "serial_tcp": f"socket://{self.cfg.serial_tcp_host}:{self.serial_tcp_port}"
+                if self._serial_srv is not None else "",
                 "can": f"socketcand {self.cfg.can_host}:{self.can_port} channel {self.cfg.can_channel}",
                 "control": f"{self.cfg.control_host}:{self.control_port}"}
 
@@ -361,18 +415,19 @@ class Emulator:
             with self._lock:
                 # the interferometer first: the driver triggers it before it sends RPDO1 +
                 # SYNC, and the frame's latency is what its short timeout watches
-                pty_key = None
+                serial_heard = False
                 for key, _ in events:
-                    if key.data == "pty":
-                        pty_key = key
+                    if key.data == "serial":
+                        serial_heard = True
                         self._handle(key)
                 for key, _ in events:
-                    if key.data != "pty":
-                        if pty_key is None and select.select(self._pty_rl, (), (), 0)[0]:
-                            # the trigger was written before the CAN frames but is heard
-                            # after them: answer it first (the TPDO's deadline is longer)
-                            pty_key = sel.get_key(self._master)
-                            self._handle(pty_key)
+                    if key.data != "serial":
+                        if not serial_heard:
+                            serial_heard = True
+                            for fd in select.select(self._serial_fds, (), (), 0)[0]:
+                                # the trigger was written before the CAN frames but is heard
+                                # after them: answer it first (the TPDO's deadline is longer)
+                                self._handle(sel.get_key(fd))
                         self._handle(key)
                 now = time.monotonic()
                 while self._timers and self._timers[0][0] <= now:
@@ -406,8 +461,10 @@ class Emulator:
         for s in list(self._ctl_clients):
             s.close()
         self._ctl_clients.clear()
-        for s in (self._can_srv, self._ctl_srv):
-            s.close()
+        self._drop_serial_conn()
+        for s in (self._can_srv, self._ctl_srv, self._serial_srv):
+            if s is not None:
+                s.close()
         for fd in (self._master, self._slave, self._wake_r, self._wake_w):
             try:
                 os.close(fd)

@@ -291,3 +291,45 @@ def test_nctf_drive_inspect_reads_and_changes_nothing(emu, tmp_path):
     text = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert "identity: device type 0x00020192" in text.stdout and "RPDO1" in text.stdout, text.stderr
+
+
+def test_the_board_on_raw_tcp_is_the_same_board_as_on_the_pty():
+    """serial_tcp_port: the interferometer board also on raw TCP (what a serial device
+    server's raw mode gives, pyserial's socket://). The driver, unchanged, runs the whole
+    axis over it; the board answers on the link that spoke; a closed TCP link is a
+    sensor fault within a tick or two that says the link closed, with zero current."""
+    cfg = EmulatorConfig(pty_link="", can_port=0, control_port=0, boot_delay_s=0.05, serial_tcp_port=0)
+    with Emulator(cfg, StageParams()) as e:
+        url = e.endpoints()["serial_tcp"]
+        assert url.startswith("socket://127.0.0.1:") and not url.endswith(":0")
+        sec = hw_section(url, e.can_port)
+        sec["interferometer"]["bad_frame_tolerance"] = 25
+        ax = make_hw_axis(sec)
+        ax.configure(PERIOD_S)
+        try:
+            assert ax.interferometer.identity.startswith("NCTF-EMU")
+            ax.enable()
+            x0 = run_ticks(ax, 0.0, 5)
+            x1 = run_for(ax, +0.3, 0.1)
+            assert ax.fault_code == 0, ax.fault_detail
+            assert x1 - x0 > 1e-6                            # the right way, as on the pty
+            assert abs(e.status()["position_m"] - ax.read()) < 2e-3
+            # the pty still serves the same board while the TCP client is connected
+            pty_ax = make_hw_axis(hw_section(e.pty_path, e.can_port))
+            pty_ax.interferometer.open(PERIOD_S)
+            assert pty_ax.interferometer.identify().startswith("NCTF-EMU")
+            pty_ax.interferometer.close()
+            # the device server goes away: the emulator drops its end of the link
+            with e._lock:
+                e._drop_serial_conn()
+            for _ in range(3):
+                ax.read()
+                ax.write(0.0)
+                if ax.fault_code:
+                    break
+            assert ax.fault_code == FAULT_SENSOR
+            assert "closed" in ax.fault_detail, ax.fault_detail
+            assert ax.state == FAULT
+            wait_applied_zero(e)
+        finally:
+            ax.close()

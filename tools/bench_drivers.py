@@ -9,9 +9,12 @@ same invocation in rotating blocks (so all see the same machine noise):
   raw-wait   the same wait, with the raw socketcand path (drivers/socketcand_raw.py)
   after      raw path, no CAN round trip in the tick: the TPDO1 of a SYNC is taken at
              the next tick's drain (tpdo_deadline_s = 0, tpdo_accept_late)
+  after-tcp  `after` with the interferometer on the emulator's raw TCP link
+             (`port = "socket://..."`, as to a serial device server) instead of its pty:
+             the same board and frames, no tty layer (its kernel worker, docs/devices.md)
   floor      no driver: one byte to a bare Python echo process on another pty, 10 back,
              waited with select() as the driver waits (the machine's cross-process
-             round trip, what `after` cannot go below)
+             round trip over a pty, what `after` cannot go below)
 
 Prints median / p99 / max of the wall time per tick (the driver cost) per way, the
 driver thread's own CPU time per tick (time.thread_time: its share, less noisy than the
@@ -75,7 +78,7 @@ while True:
         os.write(m, frame)
 """
 
-WAYS = ("before", "raw-wait", "after", "floor")
+WAYS = ("before", "raw-wait", "after", "after-tcp", "floor")
 
 
 def _floor_tick(fd: int, rl: list[int], timeout_s: float) -> None:
@@ -101,7 +104,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
     link = os.path.join(tmp, "ifm")
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--config", emulator_config or str(ROOT / "config" / "emulator.toml"),
-         "--can-port", "0", "--control-port", "0", "--pty-link", link],
+         "--can-port", "0", "--control-port", "0", "--pty-link", link, "--serial-tcp-port", "0"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     echo = subprocess.Popen([sys.executable, "-c", ECHO, str(echo_priority)], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
@@ -133,6 +136,14 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         axis.configure(0.02)      # nominal period for the timeout checks; the loop below is paced at period_s
         axis.enable()
         amp = axis.amplifier
+        # after-tcp: the same axis with its interferometer on the TCP link (same board)
+        from drivers.config import InterferometerConfig
+        from drivers.interferometer import Interferometer
+        ifm_pty = axis.interferometer
+        ifm_tcp = Interferometer(InterferometerConfig(port=ready["serial_tcp"], frame_timeout_s=wait_s,
+                                                      bad_frame_tolerance=100))
+        ifm_tcp.open(0.02)
+        ifm_tcp.identify()
         paths = {"before": (False, wait_s), "raw-wait": (True, wait_s), "after": (True, 0.0)}
         times: dict[str, list[float]] = {w: [] for w in WAYS}
         cpu: dict[str, list[float]] = {w: [] for w in WAYS}     # this thread's CPU time per tick
@@ -146,9 +157,13 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
             b += 1
             if len(times[way]) >= ticks:
                 continue
-            if way in paths:
+            if way in paths or way == "after-tcp":
                 time.sleep(2e-3)                  # the previous block's last frames are in
-                amp.use_path(*paths[way])
+                amp.use_path(*paths["after" if way == "after-tcp" else way])
+                axis.interferometer = ifm_tcp if way == "after-tcp" else ifm_pty
+                axis.interferometer.resync()      # the board numbers frames across both links
+                axis._rl = [axis.interferometer._fd, amp.fd] if amp.fd >= 0 else [axis.interferometer._fd]
+                axis._rl_ifm = [axis.interferometer._fd]
             m0 = amp.missed_tpdo
             arr = times[way]
             carr = cpu[way]
@@ -178,7 +193,10 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
                 else:
                     t_next = perf()   # skip missed periods, do not burst
             missed[way] += amp.missed_tpdo - m0
+        axis.interferometer = ifm_pty
         info = axis.describe()
+        info["late_frames"] += ifm_tcp.late_frames
+        ifm_tcp.close()
         axis.close()
     finally:
         if echo_fd >= 0:
@@ -226,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
     labels = {"before": "before: python-can recv/send, TPDO1 of this SYNC waited in the tick",
               "raw-wait": "raw socketcand path, TPDO1 of this SYNC waited in the tick",
               "after": "after: raw path, TPDO1 taken at the next tick (no CAN round trip)",
+              "after-tcp": "after, the interferometer on raw TCP (socket://) instead of the pty",
               "floor": "floor: bare pty round trip to an echo process (no driver)"}
     for key, label in labels.items():
         r = res[key]

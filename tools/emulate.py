@@ -17,6 +17,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-port", type=int, default=None, help="override [emulator] can_port (0 = any free)")
     parser.add_argument("--control-port", type=int, default=None, help="override [emulator] control_port (0 = any free)")
     parser.add_argument("--pty-link", default=None, help="override [emulator] pty_link ('' = none)")
+    parser.add_argument("--serial-tcp-port", type=int, default=None,
+                        help="override [emulator] serial_tcp_port: the board on raw TCP too (-1 = off, 0 = any free)")
     parser.add_argument("--condition", default=None, help="stage condition: default, mass_x2, friction_x4")
 
 
@@ -30,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
         conf = load_emulator_config(args.config)
         cfg = conf.emulator
         overrides = {k: v for k, v in (("can_port", args.can_port), ("control_port", args.control_port),
-                                        ("pty_link", args.pty_link)) if v is not None}
+                                        ("pty_link", args.pty_link),
+                                        ("serial_tcp_port", args.serial_tcp_port)) if v is not None}
         cfg = dataclasses.replace(cfg, **overrides)
         params = conf.stage.with_condition(args.condition) if args.condition else conf.stage
         emu = Emulator(cfg, params)
@@ -51,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         threading.Event().wait(0.01)
     # one JSON line on stdout: what a test or a person needs to connect
     print(json.dumps({"event": "emulator_ready", **emu.endpoints(), "can_port": emu.can_port,
-                      "control_port": emu.control_port, "channel": cfg.can_channel, "node_id": cfg.node_id,
+                      "control_port": emu.control_port, "serial_tcp_port": emu.serial_tcp_port,
+                      "channel": cfg.can_channel, "node_id": cfg.node_id,
                       "scheduling": emu.rt_applied}),
           flush=True)
     try:
