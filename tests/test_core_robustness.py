@@ -220,6 +220,43 @@ def test_a_sine_or_trajectory_that_starts_beyond_the_following_error_limit_is_re
     ok(h.cmd("sine", amplitude=1e-3, frequency=0.5, offset=1e-3))  # within the limit: accepted
 
 
+@pytest.mark.parametrize("cycles", [0.25, 1.6, 2.0])
+def test_a_sine_of_any_real_number_of_cycles_ends_where_it_is_no_reference_jump(cycles):
+    """The sine holds where it ended, offset + A sin(2 pi cycles): with 0.25 cycles
+    that is A above the offset (it used to jump back to the offset: a following-error
+    fault for a large amplitude)."""
+    h = Harness()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    amp, f = 1e-3, 1.0
+    res = ok(h.cmd("sine", amplitude=amp, frequency=f, cycles=cycles))
+    assert res["xr_final"] == pytest.approx(amp * np.sin(2 * np.pi * (cycles % 1.0)), abs=1e-12)
+    assert res["duration_s"] == pytest.approx(cycles / f)
+    n = int((cycles / f + 0.3) / T)
+    h.ticks(n)
+    tr = h.trace()
+    xr = tr["xr"][-n - 5:]
+    step_max = np.max(np.abs(np.diff(xr)))
+    assert step_max <= amp * 2 * np.pi * f * T * 1.001, f"reference step {step_max * 1e6:.2f} um in one period"
+    assert xr[-1] == pytest.approx(res["xr_final"], abs=1e-12)
+    st = ok(h.cmd("status"))
+    assert st["state"] == "active" and st["fault"] == "none"
+
+
+@pytest.mark.parametrize("arg, value", [("a_max", 5e-324), ("a_max", 1e-300), ("v_max", 5e-324)])
+def test_a_move_with_a_degenerate_speed_or_acceleration_is_refused_naming_it(arg, value):
+    """A denormal a_max made the move's profile underflow to zero duration: a step of
+    the whole distance in disguise; a tiny v_max an infinite duration."""
+    h = Harness()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    args = {"target": 2e-3, "v_max": 0.01, "a_max": 0.5, arg: value}
+    msg = err(h.cmd("move", **args), "out_of_range")
+    assert repr(arg) in msg and "m/s" in msg
+    h.ticks(20)
+    assert ok(h.cmd("status"))["xr"] == 0.0                         # nothing was started
+
+
 def test_move_has_no_j_max_any_more():
     h = Harness()
     h.ticks(10)

@@ -13,6 +13,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 import zmq
 
 try:
@@ -20,7 +21,7 @@ try:
 except ImportError:  # pragma: no cover
     from test_service_subprocess import Server, request
 
-from controller.service.client import Client
+from controller.service.client import Client, ServiceError
 from controller.service import protocol as P
 
 
@@ -59,10 +60,26 @@ def test_a_flooding_client_gets_busy_and_every_request_is_answered(tmp_path):
         codes = [r["error"]["code"] for r in replies if not r["ok"]]
         assert codes and set(codes) == {P.BUSY}
         assert sum(r["ok"] for r in replies) >= 50
+        # a refusal sent before validation still names its request: the client can match it
+        assert sorted(r["id"] for r in replies) == list(range(n))
         # another client is not affected by the first one's limit
         with Client(srv.command, srv.telemetry, timeout_s=10) as c:
             st = c.status()
             assert st["state"] == "inactive" and st["frontend"]["busy"] == len(codes)
+        # the Python client polling in a tight loop gets ServiceError busy, not a timeout
+        with Client(srv.command, srv.telemetry, timeout_s=10) as c:
+            with pytest.raises(ServiceError) as ei:
+                for _ in range(1000):
+                    c.status()
+            assert ei.value.code == P.BUSY and "requests/s" in ei.value.message
+        # a REQ client that sends two frames gets the bad_request (it needs the delimiter back)
+        r = ctx.socket(zmq.REQ)
+        r.setsockopt(zmq.LINGER, 0)
+        r.connect(srv.command)
+        r.send_multipart([msgpack.packb({"cmd": "ping", "id": 7}), b"x"])
+        assert r.poll(10000), "no reply to a two-frame REQ request"
+        rep = msgpack.unpackb(r.recv())
+        assert rep["error"]["code"] == P.BAD_REQUEST and "one msgpack frame" in rep["error"]["message"]
     finally:
         ctx.destroy(0)
         srv.stop()

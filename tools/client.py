@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         client = make_client(args, timeout_s=args.timeout)
-    except NctfError as exc:
+    except (NctfError, ValueError) as exc:
         print(f"nctf client: {exc}", file=sys.stderr)
         return 2
     with client as c:

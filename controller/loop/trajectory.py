@@ -102,25 +102,30 @@ class Step(Segment):
 
 class Sine(Segment):
     """xr = offset + amplitude sin(w (t - t0)), w = 2 pi f, for `cycles` periods
-    (0: forever); then holds the offset. xr' = amplitude w cos(.), xr'' = -w^2 (xr - offset)."""
+    (0: forever); then holds where the sine ended, offset + amplitude sin(2 pi cycles)
+    (the offset for whole or half cycles: no jump for any real `cycles`).
+    xr' = amplitude w cos(.), xr'' = -w^2 (xr - offset)."""
 
     def __init__(self, offset_m: float, amplitude_m: float, frequency_hz: float, t0_s: float, cycles: float = 0.0) -> None:
-        self.final_m = float(offset_m)
+        self.offset_m = float(offset_m)
         self.amplitude_m = float(amplitude_m)
         self.w_rad_per_s = 2.0 * math.pi * float(frequency_hz)
         self.t0_s = float(t0_s)
         self.t_end_s = self.t0_s + cycles / frequency_hz if cycles > 0 else math.inf
+        frac = float(cycles) % 1.0          # whole and half cycles end exactly at the offset
+        self.final_m = (self.offset_m + self.amplitude_m * math.sin(2.0 * math.pi * frac)
+                        if frac not in (0.0, 0.5) else self.offset_m)
 
     def pva(self, t_s: float, out: Pva) -> None:
         if t_s < self.t0_s or t_s >= self.t_end_s:
-            out.p_m = self.final_m
+            out.p_m = self.offset_m if t_s < self.t0_s else self.final_m
             out.v_m_per_s = 0.0
             out.a_m_per_s2 = 0.0
             return
         w = self.w_rad_per_s
         ph = w * (t_s - self.t0_s)
         s = self.amplitude_m * math.sin(ph)
-        out.p_m = self.final_m + s
+        out.p_m = self.offset_m + s
         out.v_m_per_s = self.amplitude_m * w * math.cos(ph)
         out.a_m_per_s2 = -w * w * s
 

@@ -105,6 +105,8 @@ class Client:
         self.command_endpoint = command
         self.telemetry_endpoint = telemetry
         self.timeout_s = float(timeout_s)
+        if not (0.0 < self.timeout_s <= 3600.0):
+            raise ValueError(f"timeout_s = {timeout_s!r}: must be a number of seconds in (0, 3600]")
         self._own_ctx = ctx is None
         self.ctx = ctx or zmq.Context()
         self._ids = itertools.count(1)
@@ -169,7 +171,10 @@ class Client:
                 self._reconnect()
                 raise ServiceTimeout(f"no reply from {self.command_endpoint} within {self.timeout_s} s")
             reply = P.unpack(self.sock.recv())
-            if rid is None or reply.get("id") == rid:
+            # id null: refused before the service could read the id (a large request
+            # refused busy, a malformed one); this socket has only this request in flight
+            # (a timed-out one's late reply went with the socket _reconnect closed)
+            if rid is None or reply.get("id") == rid or (reply.get("id") is None and not reply.get("ok")):
                 return reply
 
     def _reconnect(self) -> None:

@@ -306,6 +306,8 @@ class Service:
     def _move(self, a: dict, t_next: float) -> dict[str, Any]:
         self._need_active("move")
         seg = Move(self.reference.last_m, a["target"], a["v_max"], a["a_max"], t_next)
+        if seg.duration_s <= 0.0:                 # no profile (a distance below rounding): it would jump
+            self._check_jump("a move of zero duration to", a["target"])
         why = self.feasibility.check_move(seg.v, seg.a)
         if why:
             raise P.ProtocolError(P.OUT_OF_RANGE, why)
@@ -323,7 +325,10 @@ class Service:
         why = self.feasibility.check_sine(a["amplitude"], a["frequency"])
         if why:
             raise P.ProtocolError(P.OUT_OF_RANGE, why)
-        self.reference.set(Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0)))
+        seg = Sine(off, a["amplitude"], a["frequency"], t_next, a.get("cycles", 0.0))
+        self.reference.set(seg)
+        if a.get("cycles", 0.0) > 0:
+            return {"t0": t_next, "offset": off, "xr_final": seg.final_m, "duration_s": seg.t_end_s - t_next}
         return {"t0": t_next, "offset": off}
 
     def _trajectory(self, a: dict, t_next: float) -> dict[str, Any]:

@@ -173,20 +173,21 @@ class FrontEnd:
             env, raw = data[:2], data[2]
         elif len(data) == 2:                            # DEALER client: [id, payload]
             env, raw = data[:1], data[1]
-        else:
-            self._reply(data[:1], P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame"))
+        else:                                           # REQ ([id, "", ...]) or DEALER with more frames
+            env = data[:2] if len(data) > 2 and data[1] == b"" else data[:1]
+            self._reply(env, P.error_reply(None, P.BAD_REQUEST, "a request is one msgpack frame"))
             return
         who = self.auth.principal(last)
         if who is None:                                 # its key was revoked since it connected
             self.counters["forbidden"] += 1
             self._audit(None, A.Auth.address(last), "?", None, P.FORBIDDEN, "key not on the allow-list")
-            self._reply(env, P.error_reply(None, P.FORBIDDEN, "this key is not (or no longer) on the allow-list"))
+            self._reply(env, P.error_reply(P.peek_id(raw), P.FORBIDDEN, "this key is not (or no longer) on the allow-list"))
             return
         why = self._client_ok(env[0], now_s)
         if why:
             self.counters["busy"] += 1
             self._count(who, "busy")
-            self._reply(env, P.error_reply(None, P.BUSY, why))
+            self._reply(env, P.error_reply(P.peek_id(raw), P.BUSY, why))
             return
         self.control.touch(who, now_s)                  # any request of the holder renews its lease
         rid = None
@@ -454,9 +455,9 @@ class FrontEnd:
                 self.core.heartbeat()
                 next_hb = now + 0.1
                 for fid in [f for f, p in self.pending.items() if now - p[1] > PENDING_TIMEOUT_S]:
-                    env = self.pending.pop(fid)[0]
+                    env, _, _, rid, _ = self.pending.pop(fid)
                     if env is not INTERNAL_ENV:
-                        self._reply(env, P.error_reply(None, P.BUSY, f"the core did not answer within {PENDING_TIMEOUT_S} s"))
+                        self._reply(env, P.error_reply(rid, P.BUSY, f"the core did not answer within {PENDING_TIMEOUT_S} s"))
             if now >= next_sta:
                 next_sta = now + sta_every_s
                 if self.core_ever_seen:

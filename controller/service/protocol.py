@@ -116,6 +116,22 @@ def request_id(obj: Any) -> Any:
     return None
 
 
+#: a request this small is decoded for its id even when it is refused before decoding
+#: (busy, forbidden), so that the client can match the refusal; larger ones get id null
+PEEK_ID_MAX_BYTES = 4096
+
+
+def peek_id(raw: bytes) -> Any:
+    """The id of a small request, for a refusal sent before validation; None if the
+    request is large or no map with a valid id (never raises)."""
+    if len(raw) > PEEK_ID_MAX_BYTES:
+        return None
+    try:
+        return request_id(msgpack.unpackb(raw, raw=False, strict_map_key=False))
+    except Exception:  # noqa: BLE001 - any bytes at all
+        return None
+
+
 def _finite(name: str, v: Any) -> float:
     if not _is_number(v):
         raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a number, got {type(v).__name__}")
@@ -157,10 +173,17 @@ def _floats(name: str, v: Any, n_max: int) -> np.ndarray:
     return p
 
 
+#: the slowest move accepted: 1 nm/s and 1 nm/s^2 (a finite duration, a non-zero peak
+#: speed for any distance of a count or more)
+MOVE_V_MIN_M_PER_S = 1e-9
+MOVE_A_MIN_M_PER_S2 = 1e-9
+
+
 def _check_range(name: str, x: float, lo: float, hi: float, unit: str, lo_open: bool = False) -> None:
     if (x <= lo if lo_open else x < lo) or x > hi:
         lb = "(" if lo_open else "["
-        raise ProtocolError(OUT_OF_RANGE, f"{name!r} = {x!r} {unit} outside {lb}{lo}, {hi}]")
+        u = f" {unit}" if unit else ""
+        raise ProtocolError(OUT_OF_RANGE, f"{name!r} = {x!r}{u} outside {lb}{lo:g}, {hi:g}]{u}")
 
 
 def validate(obj: dict[str, Any], r: Ranges) -> Request:
@@ -237,8 +260,10 @@ def _check_ranges(cmd: str, a: dict[str, Any], r: Ranges) -> None:
     if cmd in ("step", "move"):
         _check_range("target", a["target"], -s, s, "m")
     if cmd == "move":
-        _check_range("v_max", a["v_max"], 0.0, r.v_max_m_per_s, "m/s", lo_open=True)
-        _check_range("a_max", a["a_max"], 0.0, r.a_max_m_per_s2, "m/s^2", lo_open=True)
+        # lower limits: a denormal a_max made dist * a underflow to a zero-duration move
+        # (a step in disguise), and a tiny v_max an infinite one
+        _check_range("v_max", a["v_max"], MOVE_V_MIN_M_PER_S, r.v_max_m_per_s, "m/s")
+        _check_range("a_max", a["a_max"], MOVE_A_MIN_M_PER_S2, r.a_max_m_per_s2, "m/s^2")
     elif cmd == "sine":
         amp, f = a["amplitude"], a["frequency"]
         _check_range("amplitude", amp, 0.0, r.sine_amplitude_m, "m", lo_open=True)
