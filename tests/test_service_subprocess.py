@@ -239,12 +239,23 @@ def test_client_cli_record_plot_and_bad_input_over_the_wire(tmp_path):
         # periods on a busy machine, which leaves holes in k but loses no batch)
         assert int(d["gaps"]) == 0 and d["k"][-1] - d["k"][0] >= 0.4 / 400e-6 and np.all(np.diff(d["k"]) >= 1)
         assert set("k t xr x e i late flags".split()) <= set(d.files)
+        meta = json.loads(str(d["meta"]))
+        assert float(d["dt"]) == 400e-6 and meta["complete"] is True and meta["seconds_recorded"] >= 0.4
         out = subprocess.run(NCTF + ["plot", str(npz)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
         assert out.returncode == 0 and npz.with_suffix(".png").stat().st_size > 10000
+        # a recording the service's stop cuts short says so (exit 4) and keeps what came
+        short = tmp_path / "short.npz"
+        rec = subprocess.Popen(NCTF + ["record", *ep, "--seconds", "60", "--out", str(short)], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+        time.sleep(3.0)                                     # subscribed and recording
     finally:
         code = srv.stop()
     assert code == 0
     assert_safe_final_state(srv, 0)
+    _, err = rec.communicate(timeout=60)
+    assert rec.returncode == 4 and "stopped after" in err, err
+    meta = json.loads(str(np.load(short)["meta"]))
+    assert meta["complete"] is False and 0.5 < meta["seconds_recorded"] < 60
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to pin the core apart")

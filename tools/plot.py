@@ -4,6 +4,7 @@ position and reference, error, and current against time."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -48,5 +49,9 @@ def plot(path: str | Path, out: str | Path | None = None, title: str | None = No
 
 
 def run(args: argparse.Namespace) -> int:
-    print(plot(args.file, args.out, args.title))
+    try:
+        print(plot(args.file, args.out, args.title))
+    except (OSError, ValueError, KeyError) as exc:     # missing, not an .npz, not a record
+        print(f"nctf plot: {args.file}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     return 0

@@ -302,19 +302,24 @@ class Client:
             return True
         return False
 
-    def subscribe(self, topics: tuple[str, ...] = ("tlm",), timeout_s: float | None = None) -> Iterator[Batch | Message]:
+    def subscribe(self, topics: tuple[str, ...] = ("tlm",), timeout_s: float | None = None,
+                  first_timeout_s: float | None = None) -> Iterator[Batch | Message]:
         """Yield decoded messages: Batch for tlm, Message for evt/sta. Stops after
-        `timeout_s` without any message (None: never)."""
+        `timeout_s` without any message (None: never); `first_timeout_s`, if given, is
+        the wait for the first message instead (a subscription takes a moment to reach
+        the service: the first wait may be longer than the gaps of a live stream)."""
         self.open_subscription(topics)
         assert self.sub is not None
         sub = self.sub
+        wait_s = first_timeout_s if first_timeout_s is not None else timeout_s
         while True:
             frames = getattr(self, "_pending", None)
             self._pending = None
             if frames is None:
-                if not sub.poll(None if timeout_s is None else int(timeout_s * 1000)):
+                if not sub.poll(None if wait_s is None else int(wait_s * 1000)):
                     return
                 frames = sub.recv_multipart()
+            wait_s = timeout_s
             yield self._decode(frames)
 
     def _decode(self, frames: list[bytes]) -> Batch | Message:
