@@ -298,7 +298,7 @@ class FrontEnd:
         self._audit(who, address, cmd, rid, "ok", "" if released else "did not hold control")
         if released:
             self.publish_event({"kind": "control", "event": "released", "holder": who.name, "t": now_s})
-        return P.ok_reply(rid, {"released": released})
+        return P.ok_reply(rid, {"released": released, "enforced": self.enforce_control})
 
     def _lost_control(self, holder: A.Principal, reason: str, now_s: float) -> None:
         """The holder's lease lapsed (or its key was revoked): a decelerated stop of any
