@@ -38,6 +38,7 @@ D_HB_AGE = "amplifier: no heartbeat from the drive within heartbeat_max_age_s"
 D_TPDO_LEN = "amplifier: TPDO1 of the wrong length (garbled, or the mapping changed)"
 D_BUS = "amplifier: CAN bus error"
 D_LOST = "amplifier: CAN transport closed (socketcand server gone)"
+D_STALLED = "amplifier: CAN transport stalled (socketcand server not reading frames)"
 D_CLOSED = "amplifier: bus not open"
 D_NOT_CONFIGURED = "amplifier: not configured"
 
@@ -58,6 +59,10 @@ def bus_fd(bus: Any) -> int:
         except OSError:
             return -1
     return -1
+
+
+#: cycles a fault reset waits for the statusword to leave fault (each one SYNC period)
+FAULT_RESET_SETTLE_CYCLES = 4
 
 
 def _socketcand_socket(bus: Any) -> Any:
@@ -183,6 +188,9 @@ class Amplifier:
                                            b"" if hb is None else bytes(hb.data))
             if self.cfg.socketcand_raw:
                 self._raw = self._raw_made
+            # from here on no send may block the loop (python-can's path too: its sendall
+            # then raises instead of waiting for a server that stopped reading)
+            self._tcp.setblocking(False)
         self._last_hb_s = time.perf_counter()
         self.nmt_state = rep.nmt_state
         self.statusword = rep.statusword
@@ -262,7 +270,7 @@ class Amplifier:
         if raw is not None:
             raw.pump(self._on_frame)
             if raw.lost and not self._fault_detail:
-                self._fault_detail = D_LOST
+                self._fault_detail = D_STALLED if raw.stalled else D_LOST
             return
         msg = bus.recv(0.0)
         while msg is not None:
@@ -379,7 +387,7 @@ class Amplifier:
         callable in the tick)."""
         self._expect_enabled = False
         bus = self._bus
-        if bus is not None:
+        if bus is not None and not (self._raw is not None and self._raw.lost):
             try:
                 self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
             except Exception:  # noqa: BLE001 - disabling must not raise; the watchdog is the backstop
@@ -401,6 +409,13 @@ class Amplifier:
             if f.sw_fault(self.statusword):
                 self._cycle_blocking(f.CW_FAULT_RESET, "fault reset 0x80")
                 sw = self._cycle_blocking(f.CW_SHUTDOWN, "fault reset (after)")
+                # the TPDO1 just taken may still be the one sampled at the 0x80 SYNC (a
+                # TPDO1 shows the state before that SYNC's RPDO1 acts, and in accept-late
+                # mode a late one counts): a few more cycles before calling it persistent
+                for _ in range(FAULT_RESET_SETTLE_CYCLES):
+                    if not f.sw_fault(sw):
+                        break
+                    sw = self._cycle_blocking(f.CW_SHUTDOWN, "fault reset (after)")
             else:
                 sw = self.statusword
         except HalError:
@@ -467,7 +482,7 @@ class Amplifier:
             if raw is not None:
                 raw.pump(self._on_frame_cb)
                 if raw.lost and not self._fault_detail:
-                    self._fault_detail = D_LOST
+                    self._fault_detail = D_STALLED if raw.stalled else D_LOST
             else:
                 msg = bus.recv(0.0)
                 while msg is not None:
@@ -481,7 +496,11 @@ class Amplifier:
                 self._fault_detail = D_HB_AGE
             if self._fault_detail:
                 self.detail = self._fault_detail
-                if self._fault_detail is not D_LOST:
+                if raw is not None and raw.lost:
+                    # the transport went away after another fault: say so (the service
+                    # notes a lost transport by this detail), and send nothing more
+                    self.detail = D_STALLED if raw.stalled else D_LOST
+                else:
                     self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
                 return FAULT_ACTUATOR
             lim = self._limit_a
@@ -519,7 +538,10 @@ class Amplifier:
             self.deadline = now + self._deadline_s
             self.tpdo_done = self._deadline_s <= 0.0     # 0: taken at the next tick's drain
         except Exception:  # noqa: BLE001 - a bus error is a fault, not an exception in the tick
-            self.detail = D_BUS
+            raw = self._raw
+            self.detail = D_STALLED if raw is not None and raw.stalled else D_BUS
+            if raw is not None and raw.stalled and not self._fault_detail:
+                self._fault_detail = D_STALLED
             return FAULT_ACTUATOR
         return FAULT_NONE
 
@@ -533,7 +555,7 @@ class Amplifier:
             if raw is not None:
                 raw.pump(self._on_frame_cb)
                 if raw.lost:
-                    self._fault_detail = self._fault_detail or D_LOST
+                    self._fault_detail = self._fault_detail or (D_STALLED if raw.stalled else D_LOST)
                     self.tpdo_done = True
                 elif not self._awaiting:
                     self.tpdo_done = True

@@ -19,7 +19,7 @@ import select
 import time
 from typing import Any
 
-from drivers.amplifier import D_BUS, D_LOST, Amplifier
+from drivers.amplifier import D_BUS, D_LOST, D_STALLED, Amplifier
 from drivers.amplifier import D_CLOSED as D_AMP_CLOSED
 from drivers.config import HwConfig, hw_config
 from drivers.interferometer import D_CLOSED as D_IFM_CLOSED
@@ -134,7 +134,7 @@ class HwAxis(Axis):
                 self.note_lost(icode, ifm.detail)
         if acode != FAULT_NONE:
             self.set_fault(acode, amp.detail)
-            if amp.detail is D_LOST or amp.detail is D_BUS or amp.detail is D_AMP_CLOSED:
+            if amp.detail is D_LOST or amp.detail is D_STALLED or amp.detail is D_BUS or amp.detail is D_AMP_CLOSED:
                 self.note_lost(acode, amp.detail)
             amp.disable()
         return ifm.position_m

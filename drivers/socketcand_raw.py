@@ -20,6 +20,7 @@ only takes over the socket of an open python-can bus, for the loop.
 from __future__ import annotations
 
 import array
+import errno
 import fcntl
 import socket
 import termios
@@ -76,6 +77,7 @@ class SocketcandRaw:
         self._data_views = tuple(memoryview(self._data)[:n] for n in range(9))
         self._inq = array.array("i", [0])
         self.lost = False
+        self.stalled = False     # lost because the server stopped reading (not EOF)
         self.bad_lines = 0
 
     # -- transmit ---------------------------------------------------------------------
@@ -85,10 +87,23 @@ class SocketcandRaw:
         p = self.payload
         for j, off in enumerate(self._offsets):
             tx[off:off + 2] = HEX2[p[j]]
-        self.sock.sendall(self._tx_view)
+        self._send(self._tx_view)
 
     def send_extra(self) -> None:
-        self.sock.sendall(self._extra)
+        self._send(self._extra)
+
+    def _send(self, data) -> None:
+        """Never blocks: a server that stopped reading fills the socket's buffer (~a few
+        seconds of frames), and a blocking send would then hold the loop forever. A send
+        that does not go out whole leaves a partial line in the stream, so the
+        connection is lost from then on (`lost`, `stalled`) and OSError is raised."""
+        try:
+            n = self.sock.send(data, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            n = 0
+        if n != len(data):
+            self.lost = self.stalled = True
+            raise BlockingIOError(errno.EAGAIN, "socketcand server not reading (send buffer full)")
 
     # -- receive ------------------------------------------------------------------------
     def pump(self, handler: Callable[[int, memoryview], None]) -> None:

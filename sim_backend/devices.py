@@ -28,7 +28,8 @@ class Faults:
     Amplifier: amp_fault (EMCY code of a fault whose cause persists until cleared; 0 =
     none), can_silent (drive off the bus: it neither hears nor answers, so the watchdog
     configured over SDO trips), drop_tpdo (next N TPDO1 not sent), tpdo_delay_s,
-    no_heartbeat.
+    no_heartbeat. CAN server: can_server_stall (the socketcand server stops reading its
+    clients, as a hung gateway: their sends back up).
     """
 
     beam_lost: bool = False
@@ -44,6 +45,7 @@ class Faults:
     drop_tpdo: int = 0
     tpdo_delay_s: float = 0.0
     no_heartbeat: bool = False
+    can_server_stall: bool = False
 
     def clear(self) -> None:
         for fld in dataclasses.fields(self):

@@ -189,9 +189,14 @@ class Emulator:
             self._bus_out(cob, data)
 
     def _bus_out(self, cob: int, data: bytes, sender: SocketcandClient | None = None) -> None:
+        gone = False
         for c in self._can_clients:
             if c is not sender:
                 c.send_frame(cob, data)
+                gone = gone or c.closed
+        if gone:
+            for c in [c for c in self._can_clients if c.closed and c is not sender]:
+                self._drop_can_client(c)
 
     def _at(self, due: float, fn: Any) -> None:
         self._n += 1
@@ -404,8 +409,19 @@ class Emulator:
         self._running = True
         sel = self._sel
         drive = self.drive
+        stalled = False
         while self._running:
             with self._lock:
+                if self.faults.can_server_stall != stalled:     # a hung gateway: stop reading
+                    stalled = not stalled
+                    for c in self._can_clients:
+                        try:
+                            if stalled:
+                                sel.unregister(c.sock)
+                            else:
+                                sel.register(c.sock, selectors.EVENT_READ, c)
+                        except (KeyError, ValueError):
+                            pass      # connected while stalled (read from the start), or gone
                 now = time.monotonic()
                 due = drive.next_event_s()
                 if self._timers:
@@ -441,6 +457,10 @@ class Emulator:
                     now = time.monotonic()
                 drive.on_time(now)
                 self._sync(now)
+
+    def alive(self) -> bool:
+        """The loop thread runs (False once it ended on an exception or was stopped)."""
+        return self._thread is not None and self._thread.is_alive()
 
     def start(self) -> "Emulator":
         self._thread = threading.Thread(target=self.run, name="nctf-emulator", daemon=True)

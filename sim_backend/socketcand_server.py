@@ -56,7 +56,10 @@ class SocketcandClient:
         try:
             self.sock.sendall(data)
         except OSError:
-            self.close()
+            # not closed here: the owner's selector still holds the descriptor, and a
+            # new connection given the same number would clash with it (it killed the
+            # emulator's loop); the owner drops `closed` clients (unregister, then close)
+            self.closed = True
 
     #: after `< ok >` to rawmode, no frame for this long: python-can's socketcand client reads
     #: the ok with one recv() and refuses anything more in it ("Expected '< ok >' got:
@@ -73,7 +76,7 @@ class SocketcandClient:
         except OSError:
             chunk = b""
         if not chunk:
-            self.close()
+            self.closed = True          # EOF: the owner drops it
             return
         self._buf += chunk.decode("ascii", "replace")
         while True:
@@ -112,9 +115,9 @@ class SocketcandClient:
         # other socketcand modes (bcm, isotp, control) are not served
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            try:
-                self.sock.close()
-            except OSError:
-                pass
+        """Close the socket (the owner calls this after unregistering it)."""
+        self.closed = True
+        try:
+            self.sock.close()
+        except OSError:
+            pass

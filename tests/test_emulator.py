@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import struct
 import subprocess
 import sys
@@ -333,3 +334,33 @@ def test_the_board_on_raw_tcp_is_the_same_board_as_on_the_pty():
             wait_applied_zero(e)
         finally:
             ax.close()
+
+
+def test_a_can_server_that_stops_reading_is_an_actuator_fault_not_a_hung_loop(emu, axis):
+    """A socketcand gateway that hangs: it stops reading. The drive hears no SYNC, so
+    the TPDO1 goes missing (actuator fault); the faulted axis keeps sending zero current
+    each tick until the socket's buffer is full, and the send that no longer goes out
+    whole is a lost transport ('stalled'). No tick blocks: before, sendall then held
+    the loop forever (no fault reported, the front-end lost the core)."""
+    axis.amplifier._tcp.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)   # fill it quickly
+    for c in emu._can_clients:
+        c.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    axis.enable()
+    run_ticks(axis, 0.0, 3)
+    assert emu.command("can_server_stall 1") == "ok"
+    worst = 0.0
+    for _ in range(500_000):
+        t0 = time.monotonic()
+        axis.read()
+        axis.write(0.0)
+        worst = max(worst, time.monotonic() - t0)
+        if axis.lost_code:
+            break
+    assert axis.fault_code == FAULT_ACTUATOR and axis.state == FAULT, axis.fault_detail
+    assert axis.lost_code == FAULT_ACTUATOR and "stalled" in axis.lost_detail, axis.lost_detail
+    assert worst < 1.0, f"a tick took {worst:.3f} s"     # bounded by the TPDO1 deadline, not by the server
+    t0 = time.monotonic()
+    for _ in range(100):                                 # lost: nothing more is sent, nothing blocks
+        axis.read()
+        axis.write(0.0)
+    assert time.monotonic() - t0 < 5.0

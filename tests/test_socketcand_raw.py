@@ -16,6 +16,7 @@ import can
 from can.interfaces.socketcand.socketcand import (
     convert_ascii_message_to_can_message, convert_can_message_to_ascii_message,
 )
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from drivers.socketcand_raw import SocketcandRaw, send_line_layout
@@ -178,3 +179,22 @@ def test_drain_allocates_nothing_that_stays():
 def test_layout_offsets():
     line, offs = send_line_layout(0x201, 2)
     assert line == b"< send 201 2 00 00 >" and [line[o:o + 2] for o in offs] == [b"00", b"00"]
+
+
+def test_a_server_that_stops_reading_is_a_lost_connection_never_a_blocking_send():
+    """The peer never reads: the socket's buffer fills, and the send that does not go
+    out whole raises at once (the loop would otherwise block in sendall forever) and
+    marks the connection lost and stalled."""
+    raw, peer = pair()
+    try:
+        raw.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        sent = 0
+        with pytest.raises(BlockingIOError):
+            for _ in range(1_000_000):
+                raw.send_cycle()
+                sent += 1
+        assert sent > 10                      # it sent while there was room
+        assert raw.lost and raw.stalled
+    finally:
+        raw.sock.close()
+        peer.close()

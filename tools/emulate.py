@@ -58,10 +58,14 @@ def run(args: argparse.Namespace) -> int:
                       "channel": cfg.can_channel, "node_id": cfg.node_id,
                       "scheduling": emu.rt_applied}),
           flush=True)
+    code = 0
     try:
         while not done.wait(0.5):
-            pass
+            if not emu.alive():        # its loop raised (the traceback is on stderr): a dead
+                print("nctf emulate: the emulator's loop stopped on an error; exiting", file=sys.stderr)
+                code = 1               # emulator must not look alive to the service
+                break
     finally:
         emu.close()
-        print(json.dumps({"event": "emulator_stopped"}), flush=True)
-    return 0
+        print(json.dumps({"event": "emulator_stopped", "exit_code": code}), flush=True)
+    return code
