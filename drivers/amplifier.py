@@ -17,6 +17,8 @@ preallocated buffers) instead of python-can's recv/send, unless `socketcand_raw 
 
 from __future__ import annotations
 
+import dataclasses
+
 import select
 import socket
 import struct
@@ -165,13 +167,15 @@ class Amplifier:
         if self.cfg.interface == "socketcand":
             self._open_bus(False).shutdown()
 
-    def configure(self, period_s: float) -> DriveReport:
+    def configure(self, period_s: float, boot_timeout_s: float | None = None) -> DriveReport:
         """SDO start-up on a canopen network (then disconnected), then the plain bus of
-        the loop. Raises HalError (the drive left disabled) on any mismatch."""
+        the loop. Raises HalError (the drive left disabled) on any mismatch.
+        `boot_timeout_s`: instead of the config's wait for a booting drive (a reconnect)."""
         self.close()
         self._fault_detail = ""
         self._expect_enabled = self._expect_operational = False
-        rep = start_up(self.cfg, self.device, period_s, self._open_bus(False))
+        cfg = self.cfg if boot_timeout_s is None else dataclasses.replace(self.cfg, boot_timeout_s=boot_timeout_s)
+        rep = start_up(cfg, self.device, period_s, self._open_bus(False))
         self.report = rep
         self._build(rep, period_s)
         self._bus = self._open_bus(True)

@@ -47,6 +47,8 @@ class HwAxis(Axis):
         self._rl_can: list[int] = []
         self._none: tuple = ()
         self._can_fd = -1
+        self._ifm_lost = False       # its transport went away: reset reopens it
+        self._amp_lost = False
 
     # -- lifecycle -----------------------------------------------------------------------
     def _configure(self) -> None:
@@ -70,6 +72,11 @@ class HwAxis(Axis):
             ifm.close()
             raise
         self._pending_a = 0.0
+        self._ifm_lost = self._amp_lost = False
+        self._take_fds()
+
+    def _take_fds(self) -> None:
+        ifm, amp = self.interferometer, self.amplifier
         self._can_fd = amp.fd
         self._rl = [ifm._fd, amp.fd] if amp.fd >= 0 else [ifm._fd]
         self._rl_ifm = [ifm._fd]
@@ -84,9 +91,51 @@ class HwAxis(Axis):
         self._pending_a = 0.0
         self.amplifier.disable()
 
+    #: a reset that reopens a lost CAN transport waits at most this long for a drive
+    #: that is still booting (the core is held meanwhile; the front-end gives up on a
+    #: core silent for 2 s): reset again if it was not enough
+    RECONNECT_BOOT_WAIT_S = 1.0
+
     def _reset(self) -> bool:
+        try:
+            return self._reset_devices()
+        except Exception as exc:  # noqa: BLE001 - a device error is a refusal that names it, never internal
+            self.fault_detail = f"reset: {type(exc).__name__}: {exc}"
+            return False
+
+    def _reopen_lost(self) -> bool:
+        """A transport seen gone (port closed or EOF, connection reset, server stalled):
+        open it again as configure() does, from the same config (a USB adapter plugged
+        back, `nctf emulate` restarted). False with fault_detail when it is not back."""
+        ifm, amp = self.interferometer, self.amplifier
+        if self._ifm_lost:
+            ifm.close()
+            try:
+                ifm.open(self.period_s)
+                ifm.identify()
+            except HalError as exc:
+                ifm.close()
+                self.fault_detail = f"the interferometer's link was lost and is not back: {exc}"
+                return False
+            self._ifm_lost = False
+        if self._amp_lost:
+            try:
+                amp.open()
+                amp.configure(self.period_s, boot_timeout_s=min(self.cfg.amplifier.boot_timeout_s,
+                                                                self.RECONNECT_BOOT_WAIT_S))
+            except HalError as exc:
+                amp.close()
+                self.fault_detail = f"the amplifier's link was lost and is not back: {exc}"
+                return False
+            self._amp_lost = False
+        self._take_fds()
+        return True
+
+    def _reset_devices(self) -> bool:
         ifm, amp = self.interferometer, self.amplifier
         self._pending_a = 0.0
+        if (self._ifm_lost or self._amp_lost) and not self._reopen_lost():
+            return False
         try:
             ifm.resync()
             ifm.check_status()
@@ -132,10 +181,12 @@ class HwAxis(Axis):
             self.set_fault(icode, ifm.detail)
             if ifm.detail is D_IO or ifm.detail is D_EOF or ifm.detail is D_IFM_CLOSED:
                 self.note_lost(icode, ifm.detail)
+                self._ifm_lost = True
         if acode != FAULT_NONE:
             self.set_fault(acode, amp.detail)
             if amp.detail is D_LOST or amp.detail is D_STALLED or amp.detail is D_BUS or amp.detail is D_AMP_CLOSED:
                 self.note_lost(acode, amp.detail)
+                self._amp_lost = True
             amp.disable()
         return ifm.position_m
 

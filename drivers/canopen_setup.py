@@ -299,6 +299,10 @@ def connect(cfg: AmplifierConfig, device: str, bus: Any, eds: Any) -> tuple[Any,
     return net, node
 
 
+#: one SDO attempt's timeout while waiting for a booting drive
+BOOT_POLL_S = 0.1
+
+
 def wait_for_sdo(sdo: Sdo, timeout_s: float) -> int:
     """A booting drive answers nothing: retry 0x1000 until it does (CiA 301 boot-up).
     The timeouts on the way are expected, so canopen's own lines for them ("No SDO
@@ -308,6 +312,11 @@ def wait_for_sdo(sdo: Sdo, timeout_s: float) -> int:
     log = logging.getLogger("canopen.sdo.client")
     level = log.level
     log.setLevel(logging.CRITICAL)
+    # short attempts while it boots (a drive answers an SDO in ms once up): the wait
+    # ends within BOOT_POLL_S of the boot-up, and a short boot wait still tries often
+    client = sdo.node.sdo
+    per_attempt = client.RESPONSE_TIMEOUT
+    client.RESPONSE_TIMEOUT = min(per_attempt, BOOT_POLL_S)
     try:
         while True:
             try:
@@ -316,6 +325,7 @@ def wait_for_sdo(sdo: Sdo, timeout_s: float) -> int:
                 if time.monotonic() >= end:
                     raise
     finally:
+        client.RESPONSE_TIMEOUT = per_attempt
         log.setLevel(level)
 
 

@@ -364,3 +364,47 @@ def test_a_can_server_that_stops_reading_is_an_actuator_fault_not_a_hung_loop(em
         axis.read()
         axis.write(0.0)
     assert time.monotonic() - t0 < 5.0
+
+
+def test_devices_that_go_away_and_come_back_are_reopened_by_reset(tmp_path):
+    """The device process dies (a USB adapter unplugged, a gateway rebooted): a fault with
+    zero current; `reset` while they are gone is refused naming the link; once they are
+    back at the same port and address, `reset` reopens both (the amplifier with the whole
+    SDO start-up) and the axis regulates again. Before, reset raised termios.error out of
+    the driver (an `internal` reply) and only a restart of the service helped."""
+    link = tmp_path / "ifm"
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    can_port = s.getsockname()[1]
+    s.close()
+
+    def emulator():
+        return Emulator(EmulatorConfig(pty_link=str(link), can_port=can_port, control_port=0, boot_delay_s=0.05),
+                        StageParams()).start()
+
+    first = emulator()
+    ax = make_hw_axis(hw_section(str(link), can_port))
+    ax.configure(PERIOD_S)
+    try:
+        ax.enable()
+        run_ticks(ax, 0.0, 5)
+        first.close()                                    # the devices go away
+        run_ticks(ax, 0.2, 20)
+        assert ax.state == FAULT and ax.lost_code != 0, ax.fault_detail
+        assert ax.reset() is False
+        assert "lost and is not back" in ax.fault_detail, ax.fault_detail
+        second = emulator()                              # back, same port and link
+        try:
+            assert ax.reset() is True, ax.fault_detail
+            assert ax.state == INACTIVE and ax.lost_code == 0
+            ax.enable()
+            x0 = run_ticks(ax, 0.0, 5)
+            x1 = run_for(ax, +0.3, 0.1)
+            assert ax.fault_code == 0, ax.fault_detail
+            assert x1 - x0 > 1e-6                            # it regulates the new devices
+            assert second.status()["drive_state"] == "operation enabled"
+        finally:
+            ax.close()
+            second.close()
+    finally:
+        ax.close()
