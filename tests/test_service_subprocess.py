@@ -43,12 +43,12 @@ def sim_config(tmp_path: Path) -> Path:
 
 
 class Server:
-    def __init__(self, tmp_path: Path, *extra: str) -> None:
+    def __init__(self, tmp_path: Path, *extra: str, new_session: bool = False) -> None:
         self.log = tmp_path / f"serve-{time.monotonic_ns()}.log"
         self.proc = subprocess.Popen(
             NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log), *extra],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=new_session)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             ev = self.find("listening")
@@ -171,6 +171,28 @@ def test_sigint_leaves_it_disabled(tmp_path):
     assert srv.stop(signal.SIGINT) == 0
     fin = assert_safe_final_state(srv, 0)
     assert fin["reason"] == "SIGINT"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_whole_process_group_is_a_clean_stop_exit_0(tmp_path, sig):
+    """systemctl stop (KillMode=control-group) and Ctrl-C signal every process of the
+    service, and the launcher forwards one more to the core: the second one must not
+    kill the core in its last steps (it exited 143 / 130 with the drive already safe,
+    so systemd reported a stopped unit as failed)."""
+    srv = Server(tmp_path, new_session=True)
+    ctx = zmq.Context()
+    try:
+        s = ctx.socket(zmq.DEALER)
+        s.connect(srv.command)
+        assert request(s, cmd="enable")["ok"]
+        assert request(s, cmd="sine", amplitude=1e-3, frequency=2.0)["ok"]
+        time.sleep(0.5)
+    finally:
+        ctx.destroy(0)
+    os.killpg(srv.proc.pid, sig)
+    assert srv.proc.wait(30) == 0
+    fin = assert_safe_final_state(srv, 0)
+    assert fin["reason"] == sig.name
 
 
 def test_normal_end_leaves_it_disabled(tmp_path):

@@ -422,6 +422,12 @@ class Service:
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         self.stop_requested = True
         self.stop_reason = signal.Signals(signum).name
+        # the stop is under way and bounded: a second TERM/INT (systemd signals the whole
+        # group and the launcher forwards one more) must not kill the process in its
+        # last steps, where Python's finalisation puts the default action back (exit 143
+        # with the drive already safe: a stopped unit reported as failed)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, self._on_signal)
@@ -763,6 +769,11 @@ def _fixed_mmap_threshold(threshold_bytes: int = 128 * 1024) -> None:
         pass
 
 
+class StartupInterrupted(BaseException):
+    """SIGTERM/SIGINT while the core starts (BaseException: no `except Exception` on the
+    way swallows it)."""
+
+
 def core_main(argv: list[str] | None = None) -> int:
     """The core process (`nctf serve` starts it): the loop and its channel."""
     import argparse
@@ -787,8 +798,22 @@ def core_main(argv: list[str] | None = None) -> int:
     ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
                      trajectory_points_max=cfg.commands.trajectory_points_max)
     writer, log = core_logger(ch, stream, cfg.log.level)
+
+    def interrupt(signum: int, frame: Any) -> None:  # noqa: ARG001
+        raise StartupInterrupted(signal.Signals(signum).name)
+
+    # a stop while the devices start up (an SDO start-up can wait seconds for a booting
+    # drive): abort it, the drive left disabled by start_up's own clean-up
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
     try:
         svc = Service(cfg, realtime=not args.no_rt, channel=ch, log=log)
+    except StartupInterrupted as exc:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        log.warning("startup_interrupted", signal=str(exc))
+        ch.close(0)
+        return 0                                        # a stop by signal is exit 0 (docs/service.md)
     except Exception as exc:  # noqa: BLE001 - start-up failure: say why, exit non-zero
         log.error("startup_failed", error=str(exc), kind=type(exc).__name__)
         print(f"nctf serve: start-up failed: {exc}", file=sys.stderr)

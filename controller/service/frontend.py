@@ -552,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     def stop(signum: int, frame: Any) -> None:  # noqa: ARG001
         fe.stop_requested = True
         fe.stop_reason = signal.Signals(signum).name
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # as the core: the second one (group + launcher) is the same stop
 
     def reload(signum: int, frame: Any) -> None:  # noqa: ARG001
         fe.reload_requested = True

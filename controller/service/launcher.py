@@ -85,6 +85,9 @@ class Launcher:
 
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         self.stop_signal = signum
+        core = self.core
+        if core is not None and core.poll() is None and self.front is None:
+            core.send_signal(signum)        # still starting: it aborts its start-up (the drive left disabled)
 
     def _on_hup(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         """SIGHUP (systemctl reload): the front-end reads its keys again; the core is not touched."""
@@ -98,6 +101,9 @@ class Launcher:
         signal.signal(signal.SIGHUP, self._on_hup)
         try:
             if not self.start_core():
+                if self.stop_signal and self.core is not None and self.core.returncode == 0:
+                    self._log("stopped_during_startup", signal=signal.Signals(self.stop_signal).name)
+                    return 0
                 return self.core.returncode if self.core and self.core.returncode else EXIT_STARTUP
             self._log("core_started", pid=self.core.pid, runtime_dir=str(self.runtime_dir))
             self.start_front()
