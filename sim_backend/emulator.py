@@ -120,14 +120,6 @@ class Emulator:
         self._serial_conn: socket.socket | None = None
         self.pty_path = os.ttyname(self._slave)
         self.pty_link = ""
-        if cfg.pty_link:
-            link = Path(cfg.pty_link)
-            if link.is_symlink():
-                link.unlink()
-            elif link.exists():
-                raise NctfError(f"pty_link {link} exists and is not a symlink; refusing to replace it")
-            link.symlink_to(self.pty_path)
-            self.pty_link = str(link)
         self._can_srv = self._listen(cfg.can_host, cfg.can_port, "socketcand")
         self._ctl_srv = self._listen(cfg.control_host, cfg.control_port, "fault-injection")
         self.can_port = self._can_srv.getsockname()[1]
@@ -137,6 +129,19 @@ class Emulator:
         if cfg.serial_tcp_port >= 0:
             self._serial_srv = self._listen(cfg.serial_tcp_host, cfg.serial_tcp_port, "serial TCP")
             self.serial_tcp_port = self._serial_srv.getsockname()[1]
+        # the link last, once every port is ours: an emulator that cannot start (another
+        # one holds the ports) must not point a running one's link at its own dead pty
+        if cfg.pty_link:
+            link = Path(cfg.pty_link)
+            if link.is_symlink():
+                link.unlink()
+            elif link.exists():
+                raise NctfError(f"pty_link {link} exists and is not a symlink; refusing to replace it")
+            try:
+                link.symlink_to(self.pty_path)
+            except OSError as exc:
+                raise NctfError(f"pty_link {link}: {exc}") from None
+            self.pty_link = str(link)
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._sel.register(self._master, selectors.EVENT_READ, "serial")

@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from hal.config import rng
+from hal.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,8 @@ class StageParams:
 
     def with_condition(self, name: str) -> "StageParams":
         """The paper's robustness conditions by name (see CONDITIONS)."""
+        if name not in CONDITIONS:
+            raise ConfigError(f"unknown stage condition {name!r}; known: {', '.join(CONDITIONS)}")
         return dataclasses.replace(self, **CONDITIONS[name])
 
     # effective values (after the scale factors)

@@ -25,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.deploy_config import load
     from drivers.amplifier import Amplifier
     from drivers.canopen_setup import inspect
+    from hal.config import from_mapping
     from hal.errors import NctfError
 
     try:
@@ -35,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         cfg = hw_config(dep.hw_table, dep.hw_path).amplifier
         over = {k: v for k, v in (("node_id", args.node_id), ("port", args.port)) if v is not None}
-        cfg = dataclasses.replace(cfg, **over)
+        if over:      # through the config's own checks (node_id in 1..127, ...), as if in the file
+            cfg = from_mapping(type(cfg), {**dataclasses.asdict(cfg), **over}, where="command line", prefix="amplifier.")
         amp = Amplifier(cfg)
         amp.open()
         rep = inspect(cfg, amp.device, amp._open_bus(False), listen_s=args.listen_s)

@@ -25,6 +25,10 @@ def run(args: argparse.Namespace) -> int:
     from hal.errors import NctfError
 
     from controller.deploy_config import check_endpoints
+    if not (0.0 <= args.seconds < 1e9):
+        print(f"nctf serve: --seconds {args.seconds!r}: give a number of seconds >= 0 (0: until SIGINT/SIGTERM)",
+              file=sys.stderr)
+        return 2
     try:
         cfg = deploy_config.load(args.config)  # fail here, naming file and key, before any process starts
         check_endpoints({"command": args.command or cfg.zmq.command, "telemetry": args.telemetry or cfg.zmq.telemetry},
