@@ -63,6 +63,9 @@ def bus_fd(bus: Any) -> int:
     return -1
 
 
+#: how long a socketcand server has to send its "< hi >" on connect
+SOCKETCAND_GREETING_S = 2.0
+
 #: cycles a fault reset waits for the statusword to leave fault (each one SYNC period)
 FAULT_RESET_SETTLE_CYCLES = 4
 
@@ -148,11 +151,30 @@ class Amplifier:
                                      for i in (self.tpdo_id, self.emcy_id, self.hb_id)]
         if cfg.interface == "socketcand":
             # python-can retries a refused connection for 10 s: probe first for a clear message
+            # ... and a server that accepts but does not speak socketcand (another port,
+            # a typo) would hang python-can's wait for "< hi >": check the greeting here
             try:
-                socket.create_connection((cfg.host, cfg.port), timeout=1.0).close()
+                probe = socket.create_connection((cfg.host, cfg.port), timeout=1.0)
             except OSError as exc:
                 raise HalError(f"cannot connect to the socketcand server: {exc} (is `nctf emulate` running?)",
                                device=self.device) from None
+            got = b""
+            try:
+                end = time.monotonic() + SOCKETCAND_GREETING_S
+                while b">" not in got and time.monotonic() < end:
+                    probe.settimeout(max(1e-3, end - time.monotonic()))
+                    chunk = probe.recv(64)
+                    if not chunk:
+                        break
+                    got += chunk
+            except OSError:
+                pass
+            finally:
+                probe.close()
+            if not got.startswith(b"< hi >"):
+                raise HalError(f"{cfg.host}:{cfg.port} is not a socketcand server: it sent "
+                               f"{got[:40]!r} within {SOCKETCAND_GREETING_S:g} s, not '< hi >' (check [hw.amplifier] "
+                               f"host and port)", device=self.device)
             kwargs.update(host=cfg.host, port=cfg.port, tcp_tune=True)
         elif cfg.interface == "socketcan":
             kwargs["bitrate"] = cfg.bitrate

@@ -549,3 +549,21 @@ def test_driver_against_the_localnode_drive_in_another_process_over_socketcand(t
             drive.wait(10)
         emu.terminate()
         emu.communicate(timeout=10)
+
+
+def test_a_tcp_port_that_is_not_socketcand_is_refused_not_a_hang():
+    """[hw.amplifier] port pointing at a server that accepts and says nothing (the
+    emulator's control port next to the CAN port is one typo away): python-can would
+    wait for '< hi >' forever; the probe refuses it naming host and port."""
+    import socket as so
+    srv = so.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    port = srv.getsockname()[1]
+    try:
+        amp = Amplifier(AmplifierConfig(interface="socketcand", host="127.0.0.1", port=port, channel="can0"))
+        with pytest.raises(HalError) as exc:
+            amp.open()
+        assert "not a socketcand server" in str(exc.value) and str(port) in str(exc.value)
+    finally:
+        srv.close()
