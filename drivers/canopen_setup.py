@@ -135,7 +135,9 @@ class DriveReport:
                f"mNm, max torque 0x6072 = {self.max_torque_per_mille} per mille, max current 0x6073 = "
                f"{self.max_current_per_mille} per mille",
                f"  current: target {self.target_a_per_lsb * 1e6:g} uA per unit (the command's resolution), actual "
-               f"{self.actual_a_per_lsb * 1e6:g} uA per unit, limit {self.current_limit_a:g} A",
+               f"{self.actual_a_per_lsb * 1e6:g} uA per unit, limit "
+               + (f"{self.current_limit_a:g} A" if math.isfinite(self.current_limit_a)
+                  else "(set by the service's start-up, from the config and 0x6073)"),
                f"  cycle 0x1006 = {self.cycle_period_us} us, heartbeat 0x1017 = {self.heartbeat_ms} ms, consumer 0x1016:1 = "
                f"{h(self.heartbeat_consumer)}, abort connection 0x6007 = {self.abort_connection_option}",
                f"  state: statusword {f.statusword_text(self.statusword) if self.statusword >= 0 else 'n/a'}, "

@@ -45,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"nctf drive inspect: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(dataclasses.asdict(rep), default=str))
+        # strict JSON: what a read-only inspection does not compute is null, not NaN
+        print(json.dumps({k: (None if isinstance(v, float) and v != v else v)
+                          for k, v in dataclasses.asdict(rep).items()}, default=str))
     else:
         print("\n".join(rep.lines()))
     return 0

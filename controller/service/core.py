@@ -64,6 +64,12 @@ class Service:
         self.realtime = isinstance(self.clock, RtClock) if realtime is None else realtime
         self.axis = axis if axis is not None else build_axis(cfg)
         self.axis.configure(self.period_s)
+        describe = getattr(self.axis, "describe", None)
+        if describe is not None:          # the devices' start-up report (docs/deploy.md): what was checked
+            d = describe()
+            self.log.info("devices_configured", **{k: v for k, v in d.items() if k != "drive"})
+            for line in d.get("drive") or ():
+                self.log.info("drive_report", line=line)
         self.laws = laws if laws is not None else build_laws(cfg, self.log)
         if cfg.loop.controller not in self.laws:
             raise HalError(f"controller {cfg.loop.controller!r} is not available; have {sorted(self.laws)}")
