@@ -391,6 +391,36 @@ def inspect(cfg: AmplifierConfig, device: str, bus: Any, listen_s: float = 0.0) 
     return rep
 
 
+def clear_fault(cfg: AmplifierConfig, device: str, bus: Any) -> tuple[int, int, int]:
+    """A fault reset by SDO, for a drive that latched a fault while no service ran (its
+    watchdog tripped when the service died, an over-current): NMT pre-operational (no
+    PDO acts), then controlword 0x06, 0x80 (the rising edge of bit 7), 0x06 on 0x6040,
+    and up to step_timeout_s for the statusword to leave fault. The drive is left
+    disabled; a cause that persists keeps it in fault. Returns (statusword before,
+    error code 0x603F before, statusword after)."""
+    eds = load_eds(cfg, device)
+    net, node = connect(cfg, device, bus, eds)
+    try:
+        sdo = Sdo(node, device, eds)
+        wait_for_sdo(sdo, cfg.boot_timeout_s)
+        node.nmt.send_command(f.NMT_PRE_OPERATIONAL)
+        before = sdo.read(f.OD_STATUSWORD)
+        code = sdo.try_read(f.OD_ERROR_CODE)
+        after = before
+        if f.sw_fault(before):
+            sdo.write(f.OD_CONTROLWORD, 0, f.CW_SHUTDOWN)
+            sdo.write(f.OD_CONTROLWORD, 0, f.CW_FAULT_RESET)
+            sdo.write(f.OD_CONTROLWORD, 0, f.CW_SHUTDOWN)
+            end = time.monotonic() + cfg.step_timeout_s
+            while True:
+                after = sdo.read(f.OD_STATUSWORD)
+                if not f.sw_fault(after) or time.monotonic() >= end:
+                    break
+    finally:
+        net.disconnect()
+    return before, code, after
+
+
 def _read_scaling(sdo: Sdo, rep: DriveReport) -> None:
     rated_ma = sdo.try_read(f.OD_RATED_CURRENT)
     rep.rated_current_a = rated_ma * 1e-3 if rated_ma >= 0 else math.nan
@@ -449,7 +479,8 @@ def _start_up(cfg: AmplifierConfig, sdo: Sdo, node: Any, period_s: float, rep: D
     if f.sw_fault(sw):
         code = sdo.try_read(f.OD_ERROR_CODE)
         raise HalError(f"the drive is in fault: statusword {f.statusword_text(sw)}, error code 0x603F = "
-                       f"0x{code & 0xFFFF:04X} ({f.emcy_name(code)}); clear the cause and reset",
+                       f"0x{code & 0xFFFF:04X} ({f.emcy_name(code)}); clear the cause, then `nctf drive reset` "
+                       f"(a fault the drive latched while no service ran, e.g. its watchdog)",
                        code="actuator", device=dev)
     if f.sw_operation_enabled(sw) or f.sw_is(sw, f.SW_QUICK_STOP_ACTIVE):
         sdo.write(f.OD_CONTROLWORD, 0, f.CW_SHUTDOWN)

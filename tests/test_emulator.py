@@ -408,3 +408,30 @@ def test_devices_that_go_away_and_come_back_are_reopened_by_reset(tmp_path):
             second.close()
     finally:
         ax.close()
+
+
+def test_nctf_drive_reset_clears_a_latched_fault_once_its_cause_is_gone(emu):
+    """A drive that latched a fault while no service ran refuses every start-up
+    ('the drive is in fault'); clear_fault (nctf drive reset) resets it by SDO, leaves it
+    disabled, and does not clear a fault whose cause persists."""
+    from drivers.amplifier import Amplifier
+    from drivers.canopen_setup import clear_fault
+    from drivers.config import hw_config
+
+    cfg = hw_config(hw_section(emu.pty_path, emu.can_port)).amplifier
+    assert emu.command("amp_fault 8976") == "ok"                  # 0x2310 over-current, cause persists
+    time.sleep(0.05)
+    assert emu.status()["drive_state"] == "fault"
+    amp = Amplifier(cfg)
+    with pytest.raises(HalError) as ei:
+        amp.configure(PERIOD_S)
+    assert "in fault" in str(ei.value) and "nctf drive reset" in str(ei.value)
+    before, code, after = clear_fault(cfg, amp.device, amp._open_bus(False))
+    assert f.sw_fault(before) and code & 0xFFFF == 0x2310 and f.sw_fault(after)   # the cause persists
+    assert emu.command("amp_fault 0") == "ok"
+    before, code, after = clear_fault(cfg, amp.device, amp._open_bus(False))
+    assert f.sw_fault(before) and not f.sw_fault(after)
+    st = emu.status()
+    assert st["drive_state"] != "operation enabled" and st["applied_current_a"] == 0.0   # left disabled
+    amp.configure(PERIOD_S)                                          # and the start-up takes it now
+    amp.close()
