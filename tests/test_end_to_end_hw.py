@@ -55,12 +55,13 @@ def write_configs(tmp_path: Path) -> tuple[Path, Path]:
     emu = sub_once(r'^pty_link = ".*?"', f'pty_link = "{link}"', emu)
     emu = sub_once(r"^can_port = \d+", "can_port = 0", emu)
     emu = sub_once(r"^control_port = \d+", "control_port = 0", emu)
+    emu = sub_once(r"^serial_tcp_port = -?\d+", "serial_tcp_port = 0", emu)   # the board on TCP too
     emu_toml = tmp_path / "emulator.toml"
     emu_toml.write_text(emu)
     return emu_toml, link
 
 
-def write_service_config(tmp_path: Path, link: Path, can_port: int) -> Path:
+def write_service_config(tmp_path: Path, link: Path | str, can_port: int) -> Path:
     hw = (CONFIG / "hw-emulated.toml").read_text()
     hw = sub_once(r'^port = "/tmp/nctf-interferometer"', f'port = "{link}"', hw)
     hw = sub_once(r"^port = 29536", f"port = {can_port}", hw)
@@ -198,8 +199,11 @@ def emu_status(ctl: EmulatorControl) -> dict:
 
 
 @pytest.fixture
-def stack(tmp_path):
-    """The emulator and the service as subprocesses; both always killed at the end."""
+def stack(tmp_path, request):
+    """The emulator and the service as subprocesses; both always killed at the end.
+    The interferometer over the pty, or (indirect parameter "tcp") over the board's raw
+    TCP link (port = "socket://...")."""
+    over_tcp = getattr(request, "param", "pty") == "tcp"
     emu_toml, link = write_configs(tmp_path)
     procs: list[subprocess.Popen] = []
     ctx = zmq.Context()
@@ -211,7 +215,7 @@ def stack(tmp_path):
         ready = read_json_line(emu, 30)
         assert ready["event"] == "emulator_ready" and ready["pty_link"] == str(link), ready
         ctl = EmulatorControl("127.0.0.1", ready["control_port"], timeout_s=10)
-        svc_toml = write_service_config(tmp_path, link, ready["can_port"])
+        svc_toml = write_service_config(tmp_path, ready["serial_tcp"] if over_tcp else link, ready["can_port"])
         log = LogFile(tmp_path / "serve.log")
         svc = subprocess.Popen(NCTF + ["serve", "--config", str(svc_toml), "--log-file", str(log.path)], cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -234,6 +238,11 @@ def stack(tmp_path):
         ctx.destroy(0)
 
 
+# over TCP: this test is about settling, faults and reset, and on the shared 2-vCPU CI
+# machine the pty's frames (which wait for an ordinary kernel worker, docs/devices.md)
+# came in runs of 100 late ones (the test's tolerance, 40 ms) in 1 run of 8; the pty
+# path runs end to end in the watchdog test below and in tests/test_emulator.py
+@pytest.mark.parametrize("stack", ["tcp"], indirect=True)
 def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
     ctl, log = stack["ctl"], stack["log"]
     svc_proc, emu_proc = stack["svc"], stack["emu"]
