@@ -90,3 +90,19 @@ def test_serve_refuses_to_start_on_a_bad_file(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tools.cli", "serve", "--config", str(p)], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "hwm" in out.stderr and str(p) in out.stderr
+
+
+def test_a_stall_limit_not_below_the_drives_watchdog_is_refused_before_any_device_is_touched():
+    """[rt] max_stall_s must be below [hw.amplifier] watchdog_timeout_s: the service calls
+    a stall a fault, with its reason, before the drive's own watchdog cuts the output."""
+    import dataclasses
+
+    from controller import deploy_config
+    from controller.service.core import Service
+    from hal.errors import ConfigError
+
+    cfg = deploy_config.load(ROOT / "config" / "emulated.toml")
+    bad = dataclasses.replace(cfg, rt=dataclasses.replace(cfg.rt, max_stall_s=60e-3))   # the watchdog: 50 ms
+    with pytest.raises(ConfigError) as ei:
+        Service(bad, realtime=False)          # no emulator runs: it must fail before opening anything
+    assert "max_stall_s" in str(ei.value) and "watchdog_timeout_s" in str(ei.value)

@@ -87,8 +87,9 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps({"ok": False, "error": {"code": exc.code, "message": exc.message}}))
             return 1
         except ServiceTimeout as exc:
-            hint = ("; a service with keys answers no client without --key and --server-key"
-                    if args.key is None and not args.command_endpoint.startswith("ipc://") else "")
+            hint = ("; is the service running there? (a service with keys also answers no client without --key "
+                    "and --server-key)" if args.key is None and not args.command_endpoint.startswith("ipc://")
+                    else "; is the service running there?")
             print(f"nctf client: {exc}{hint}", file=sys.stderr)
             return 3
     print(json.dumps({"ok": True, "result": res}, indent=2, default=str))

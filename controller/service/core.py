@@ -35,7 +35,7 @@ from controller.service.channel import K_REQ, CoreChannel
 from controller.service.slots import SlotError
 from controller.service import logs
 from controller.service import protocol as P
-from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, HalError, LifecycleError
+from hal.errors import FAULT_NAMES, FAULT_NONE, FAULT_STALL, ConfigError, HalError, LifecycleError
 from hal.interfaces import ACTIVE, FAULT, Axis
 
 #: what an overrun came from (Service._note_cause)
@@ -63,6 +63,13 @@ class Service:
         self.clock = clock if clock is not None else RtClock(cfg.rt.spin_s)
         self.realtime = isinstance(self.clock, RtClock) if realtime is None else realtime
         self.axis = axis if axis is not None else build_axis(cfg)
+        amp_cfg = getattr(getattr(self.axis, "cfg", None), "amplifier", None)
+        wd = getattr(amp_cfg, "watchdog_timeout_s", None)
+        if wd is not None and cfg.rt.max_stall_s >= wd:
+            # the service must call a stall a fault (with its reason) before the drive's
+            # own watchdog cuts the output without one (issue 11: below the watchdog)
+            raise ConfigError(f"{cfg.path}: [rt] max_stall_s = {cfg.rt.max_stall_s:g} s is not below the drive's "
+                              f"watchdog, [hw.amplifier] watchdog_timeout_s = {wd:g} s")
         self.axis.configure(self.period_s)
         describe = getattr(self.axis, "describe", None)
         if describe is not None:          # the devices' start-up report (docs/deploy.md): what was checked
