@@ -48,6 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="", help="write the figures here too")
     p.add_argument("--tty-wait", default="", choices=("", "select", "fionread"),
                    help="emulated: [hw.interferometer] tty_wait (default: the config's)")
+    p.add_argument("--serial", default="pty", choices=("pty", "tcp"),
+                   help="emulated: the interferometer over the emulator's pty, or its raw TCP link (socket://)")
     p.add_argument("--pin", action="store_true", help="[rt] cpu = 1 for the core, frontend_cpu = 0 for the front-end; "
                    "the load generator on the CPUs other than the core's")
 
@@ -64,9 +66,10 @@ class Stack:
     """`nctf serve` (and for `emulated`, `nctf emulate`) in a temporary directory."""
 
     def __init__(self, backend: str, tmp: Path, pin: bool = False, tty_wait: str = "",
-                 edit: Callable[[str], str] | None = None) -> None:
+                 edit: Callable[[str], str] | None = None, serial: str = "pty") -> None:
         """`edit`: applied to the config text before the service starts (tools/bench_auth.py)."""
         self.pin = pin
+        self.serial = serial
         self.tty_wait = tty_wait
         self.emu = None
         self.backend = backend
@@ -107,7 +110,7 @@ class Stack:
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                     preexec_fn=lambda: os.sched_setaffinity(0, ALL_CPUS))
         ready = read_json_line(self.emu, 30)
-        cfg = write_service_config(self.tmp, link, ready["can_port"])
+        cfg = write_service_config(self.tmp, ready["serial_tcp"] if self.serial == "tcp" else link, ready["can_port"])
         if self.tty_wait:
             hw = self.tmp / "hw.toml"
             hw.write_text(_sub(r"^(frame_timeout_s = .*)$", rf'\1\ntty_wait = "{self.tty_wait}"', hw.read_text()))
@@ -359,13 +362,13 @@ def _prepare(ctl: Ctl, name: str) -> None:
 
 
 def run_backend(backend: str, seconds: float, pin: bool = False, rounds: int = 3, seed: int = 0,
-                rows: list[dict] | None = None, tty_wait: str = "") -> list[dict]:
+                rows: list[dict] | None = None, tty_wait: str = "", serial: str = "pty") -> list[dict]:
     """idle, case, idle, case, ..., idle: each case `rounds` times, in a shuffled order
     each round, so that every case run has an idle run of the same length, under the
     same conditions, right before and right after it. (One idle run at the start and
     one at the end would compare a case with whatever the machine did minutes away.)"""
     tmp = Path(tempfile.mkdtemp(prefix=f"nctf-stress-{backend}-"))
-    stack = Stack(backend, tmp, pin, tty_wait)
+    stack = Stack(backend, tmp, pin, tty_wait, serial=serial)
     ctx = zmq.Context()
     ctl = Ctl(ctx, stack.command)
     rows = [] if rows is None else rows               # appended to as it goes: a failure keeps the runs so far
@@ -472,7 +475,7 @@ def run(args: argparse.Namespace) -> int:
     errors = {}
     for b in backends:
         try:
-            run_backend(b, args.seconds, args.pin, args.rounds, args.seed, rows, args.tty_wait)
+            run_backend(b, args.seconds, args.pin, args.rounds, args.seed, rows, args.tty_wait, args.serial)
         except Exception as exc:  # noqa: BLE001 - a stack that fails is a finding: report it, go on
             errors[b] = f"{type(exc).__name__}: {exc}"
             print(f"  {b}: the run failed: {errors[b]}", flush=True)
@@ -480,7 +483,7 @@ def run(args: argparse.Namespace) -> int:
             Path(args.json).write_text(json.dumps({"partial": True, "runs": rows, "errors": errors}, indent=1))
     backends = [b for b in backends if b not in errors or any(r["backend"] == b and r["case"] == "idle" for r in rows)]
     summaries = [s for b in backends for s in summarise(rows, b)]
-    tw = f" --tty-wait {args.tty_wait}" if args.tty_wait else ""
+    tw = (f" --tty-wait {args.tty_wait}" if args.tty_wait else "") + (" --serial tcp" if args.serial == "tcp" else "")
     print(f"\n`nctf bench stress --seconds {args.seconds:g} --rounds {args.rounds}{' --pin' if args.pin else ''}{tw}` "
           f"({started}, {platform.machine()}, {os.cpu_count()} cpus, load average at the end "
           f"{os.getloadavg()[0]:.2f})\n")
