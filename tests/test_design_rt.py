@@ -291,7 +291,11 @@ def test_emulated_hw_design(emulator):
     m = re.search(r"(\d+) ticks, (\d+) overruns \((\d+) ticks skipped", head)
     assert m and "hw backend" in head, head
     es = assert_drive_safe(emulator["ctl"])
-    assert 8e-3 < es["position_m"] < 11e-3, es          # the pulse moved the table ~9.4 mm, and it stopped
+    # the pulse moved the table (9.4 mm nominal) and it stopped. Under a CPU hog the
+    # emulator process, starved, latches the pulse's current late and the table goes less
+    # far: 8.07-9.45 mm in 6 runs of either tree, once 7.2 mm in a CI run (2026-12-18);
+    # the design above, from the same record, is what the test checks
+    assert 5e-3 < es["position_m"] < 11e-3, es
     print(f"\nemulated hw: K = {d.gain_m_per_s2_per_a:.4f} (Kf/M {K_TRUE:.4f}); NCT(1 mm) = "
           f"{nct_at(d, 1e-3) * 1e3:.3f} mm/s (sim {nct_at(SIM_DESIGN, 1e-3) * 1e3:.3f}), NCT(5 mm) = "
           f"{nct_at(d, 5e-3) * 1e3:.3f} mm/s (sim {nct_at(SIM_DESIGN, 5e-3) * 1e3:.3f}); "
