@@ -238,11 +238,6 @@ def stack(tmp_path, request):
         ctx.destroy(0)
 
 
-# over TCP: this test is about settling, faults and reset, and on the shared 2-vCPU CI
-# machine the pty's frames (which wait for an ordinary kernel worker, docs/devices.md)
-# came in runs of 100 late ones (the test's tolerance, 40 ms) in 1 run of 8; the pty
-# path runs end to end in the watchdog test below and in tests/test_emulator.py
-@pytest.mark.parametrize("stack", ["tcp"], indirect=True)
 def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
     ctl, log = stack["ctl"], stack["log"]
     svc_proc, emu_proc = stack["svc"], stack["emu"]
@@ -255,13 +250,26 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
         wait_for(lambda: col.last_k() >= 0, 20, "the first telemetry batch")   # subscription live
 
         # -- enable, 1 mm step through the real drivers; it settles ---------------------------------
-        c.enable()
-        rep = c.step(STEP_M)
-        k_step = rep["k0"]
-        k_end = k_step + int(3.0 / PERIOD_S)                   # 3 s of loop time after the step
-        wait_for(lambda: col.last_k() >= k_end or c.status()["state"] != "active", 30,
-                 "3 s of loop time after the step", poll_s=0.1)
-        st = c.status()
+        # On the shared 2-vCPU CI machine the emulator process (or the kernel worker its
+        # pty's bytes wait for, docs/devices.md) is starved now and then for longer than
+        # the frame tolerance (100 frames, 40 ms), in about 1 run of 8 with a CPU hog; the
+        # service's answer, a sensor fault with zero current, is the right one. Then the
+        # table goes back to the start and the step is repeated (as test_design_rt repeats
+        # a design after a stall); any other fault fails at once.
+        for attempt in range(3):
+            c.enable()
+            rep = c.step(STEP_M)
+            k_step = rep["k0"]
+            k_end = k_step + int(3.0 / PERIOD_S)                   # 3 s of loop time after the step
+            wait_for(lambda: col.last_k() >= k_end or c.status()["state"] != "active", 30,
+                     "3 s of loop time after the step", poll_s=0.1)
+            st = c.status()
+            starved = st["fault"] == "sensor" and "no frame within the timeout" in st["fault_detail"]
+            if not starved or attempt == 2:
+                break
+            assert ctl("set_position 0.0") == "ok"
+            time.sleep(0.2)
+            c.reset()
         assert st["state"] == "active" and st["fault"] == "none", brief(st)
         tr = col.trace()
         k, x, xr, fl = tr["k"], tr["x"], tr["xr"], tr["flags"]
@@ -282,13 +290,14 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
               f"overruns so far = {st['overruns']} (skipped {st['skipped_ticks']})")
 
         # -- beam loss: the service disables and reports 'beam' ----------------------------------------
+        k_before_beam = c.status()["tick"]          # (a repeated step left an earlier fault in the trace)
         assert ctl("beam_lost 1") == "ok"
         st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 10, "the beam fault")
         assert st["fault"] == "beam" and st["axis_state"] == "fault" and st["i"] == 0.0, brief(st)
         k_now = st["tick"]
         wait_for(lambda: col.last_k() >= k_now + 100, 10, "telemetry after the beam fault")
         tr = col.trace()
-        faulted = np.nonzero(tr["flags"] & FLAG_FAULT)[0]
+        faulted = np.nonzero(((tr["flags"] & FLAG_FAULT) != 0) & (tr["k"] >= k_before_beam))[0]
         assert faulted.size, "no tick carries the fault flag"
         k_fault = int(tr["k"][faulted[0]])
         later = tr["k"] >= k_fault
