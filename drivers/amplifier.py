@@ -18,7 +18,6 @@ preallocated buffers) instead of python-can's recv/send, unless `socketcand_raw 
 from __future__ import annotations
 
 import dataclasses
-
 import select
 import socket
 import struct
@@ -68,6 +67,11 @@ SOCKETCAND_GREETING_S = 2.0
 
 #: cycles a fault reset waits for the statusword to leave fault (each one SYNC period)
 FAULT_RESET_SETTLE_CYCLES = 4
+
+
+def _lost_detail(raw: SocketcandRaw) -> str:
+    """Why a lost raw connection is lost: the server stopped reading, or closed it."""
+    return D_STALLED if raw.stalled else D_LOST
 
 
 def _socketcand_socket(bus: Any) -> Any:
@@ -296,7 +300,7 @@ class Amplifier:
         if raw is not None:
             raw.pump(self._on_frame)
             if raw.lost and not self._fault_detail:
-                self._fault_detail = D_STALLED if raw.stalled else D_LOST
+                self._fault_detail = _lost_detail(raw)
             return
         msg = bus.recv(0.0)
         while msg is not None:
@@ -508,7 +512,7 @@ class Amplifier:
             if raw is not None:
                 raw.pump(self._on_frame_cb)
                 if raw.lost and not self._fault_detail:
-                    self._fault_detail = D_STALLED if raw.stalled else D_LOST
+                    self._fault_detail = _lost_detail(raw)
             else:
                 msg = bus.recv(0.0)
                 while msg is not None:
@@ -525,7 +529,7 @@ class Amplifier:
                 if raw is not None and raw.lost:
                     # the transport went away after another fault: say so (the service
                     # notes a lost transport by this detail), and send nothing more
-                    self.detail = D_STALLED if raw.stalled else D_LOST
+                    self.detail = _lost_detail(raw)
                 else:
                     self._send_rpdo_sync(bus, f.CW_SHUTDOWN, 0)
                 return FAULT_ACTUATOR
@@ -581,7 +585,7 @@ class Amplifier:
             if raw is not None:
                 raw.pump(self._on_frame_cb)
                 if raw.lost:
-                    self._fault_detail = self._fault_detail or (D_STALLED if raw.stalled else D_LOST)
+                    self._fault_detail = self._fault_detail or _lost_detail(raw)
                     self.tpdo_done = True
                 elif not self._awaiting:
                     self.tpdo_done = True

@@ -105,6 +105,14 @@ def _check_value(tp: Any, value: Any, where: str, key: str, meta: dict[str, Any]
     return value
 
 
+def with_overrides(obj: T, overrides: dict[str, Any], where: str = "command line", prefix: str = "") -> T:
+    """`obj` (a config dataclass) with some keys replaced, through the same checks as
+    a file's (dataclasses.replace would skip the ranges and types)."""
+    if not overrides:
+        return obj
+    return from_mapping(type(obj), {**dataclasses.asdict(obj), **overrides}, where, prefix)
+
+
 def from_mapping(cls: type[T], data: dict[str, Any], where: str = "<config>", prefix: str = "") -> T:
     """Build dataclass `cls` from a mapping, strictly."""
     if not isinstance(data, dict):

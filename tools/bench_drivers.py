@@ -162,8 +162,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
                 amp.use_path(*paths["after" if way == "after-tcp" else way])
                 axis.interferometer = ifm_tcp if way == "after-tcp" else ifm_pty
                 axis.interferometer.resync()      # the board numbers frames across both links
-                axis._rl = [axis.interferometer._fd, amp.fd] if amp.fd >= 0 else [axis.interferometer._fd]
-                axis._rl_ifm = [axis.interferometer._fd]
+                axis._take_fds()
             m0 = amp.missed_tpdo
             arr = times[way]
             carr = cpu[way]

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.deploy_config import load
     from drivers.amplifier import Amplifier
     from drivers.canopen_setup import inspect
-    from hal.config import from_mapping
+    from hal.config import with_overrides
     from hal.errors import NctfError
 
     try:
@@ -42,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         cfg = hw_config(dep.hw_table, dep.hw_path).amplifier
         over = {k: v for k, v in (("node_id", args.node_id), ("port", args.port)) if v is not None}
-        if over:      # through the config's own checks (node_id in 1..127, ...), as if in the file
-            cfg = from_mapping(type(cfg), {**dataclasses.asdict(cfg), **over}, where="command line", prefix="amplifier.")
+        cfg = with_overrides(cfg, over, prefix="amplifier.")     # node_id in 1..127, ... as in the file
         amp = Amplifier(cfg)
         amp.open()
         if args.action == "reset":

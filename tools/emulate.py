@@ -23,9 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from hal.config import from_mapping
+    from hal.config import with_overrides
     from hal.errors import NctfError
     from sim_backend.emulator import Emulator, load_emulator_config
 
@@ -35,8 +33,7 @@ def run(args: argparse.Namespace) -> int:
         overrides = {k: v for k, v in (("can_port", args.can_port), ("control_port", args.control_port),
                                         ("pty_link", args.pty_link),
                                         ("serial_tcp_port", args.serial_tcp_port)) if v is not None}
-        # through the config's own checks (ranges, types), as if they were in the file
-        cfg = from_mapping(type(cfg), {**dataclasses.asdict(cfg), **overrides}, where="command line", prefix="emulator.")
+        cfg = with_overrides(cfg, overrides, prefix="emulator.")    # ranges and types as in the file
         params = conf.stage.with_condition(args.condition) if args.condition else conf.stage
         emu = Emulator(cfg, params)
     except NctfError as exc:
