@@ -54,6 +54,9 @@ class RtSection:
     mlockall: bool = True
     gc_freeze: bool = True
     spin_s: float = field(default=100e-6, metadata=rng(0.0, 0.1, "spin (busy-wait) the last part before a deadline"))
+    #: PM QoS (controller.rt.setup.hold_cpu_latency): no CPU sleeps in an idle state that
+    #: takes longer than this to leave while the loop runs; -1: do not ask
+    cpu_latency_us: int = field(default=0, metadata=rng(-1, 10**6, "longest CPU wake-up from idle [us] while the loop runs; -1: do not ask"))
     #: false: overruns are counted, skipped and reported but never a fault. Only for tests
     #: of behaviour on a shared machine (tests/test_end_to_end_hw.py); never on a stage PC
     overrun_fault: bool = True

@@ -42,6 +42,7 @@ def write(tmp_path, text, name="dep.toml"):
     ("period_s = 400e-6", "period_s = -1.0", "period_s"),
     ("soft_travel_m = 20e-3", "soft_travel_m = 30e-3", "soft_travel_m"),     # outside +-22 mm
     ("gc_freeze = true", "gc_freeze = 1", "gc_freeze"),
+    ("gc_freeze = true", "gc_freeze = true\ncpu_latency_us = -2", "cpu_latency_us"),
     ("[stage]", "[stage]\nmass = 3.0", "mass"),                              # unknown stage key
     ('backend = "sim"', 'backend = "sims"', "backend"),
     ('level = "info"', 'level = "loud"', "level"),

@@ -84,8 +84,52 @@ def test_setup_reports_every_step_and_refusals(monkeypatch):
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     rep = setup_realtime(fifo_priority=50, cpu=0, mlockall=False, gc_freeze=False)
     steps = {r["step"]: r for r in rep}
-    assert set(steps) == {"cpu_affinity", "sched_fifo", "mlockall", "gc_freeze"}
+    assert set(steps) == {"cpu_affinity", "sched_fifo", "mlockall", "gc_freeze", "cpu_latency"}
+    assert not steps["cpu_latency"]["applied"] and "not requested" in steps["cpu_latency"]["detail"]
     assert not steps["sched_fifo"]["applied"] and "not permitted" in steps["sched_fifo"]["detail"]
     assert not steps["cpu_affinity"]["applied"]
     assert steps["mlockall"]["detail"] == "not requested"
     assert gc.isenabled() == was_enabled
+
+
+def test_cpu_latency_request_is_written_as_int32_and_held_until_released(tmp_path, monkeypatch):
+    """PM QoS: the int32 goes to /dev/cpu_dma_latency and the request lasts while the
+    descriptor is open; the report names the idle states it rules out."""
+    import os
+    import struct
+    from controller.rt import setup as S
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    for k, (name, lat) in enumerate([("POLL", 0), ("C1", 2), ("C6", 133)]):
+        d = tmp_path / "cpu1" / "cpuidle" / f"state{k}"
+        d.mkdir(parents=True)
+        (d / "name").write_text(name + "\n")
+        (d / "latency").write_text(f"{lat}\n")
+    monkeypatch.setattr(S, "CPU_DMA_LATENCY", str(dev))
+    monkeypatch.setattr(S, "CPUIDLE_GLOB", str(tmp_path / "cpu{cpu}" / "cpuidle" / "state*"))
+    try:
+        rep = {r["step"]: r for r in S.setup_realtime(0, 1, False, False, cpu_latency_us=10)}
+        r = rep["cpu_latency"]
+        assert r["applied"], r
+        assert struct.unpack("=i", dev.read_bytes()) == (10,)
+        assert "C6 (133 us)" in r["detail"] and "C1" not in r["detail"]
+        fd = S._qos_fd
+        os.fstat(fd)                                   # held open: the request stands
+    finally:
+        S.undo_realtime()
+    assert S._qos_fd == -1
+    try:
+        os.fstat(fd)
+        raise AssertionError("the request's descriptor is still open after undo_realtime()")
+    except OSError:
+        pass
+
+
+def test_cpu_latency_refused_is_reported_with_the_device_and_the_remedy(tmp_path, monkeypatch):
+    from controller.rt import setup as S
+    monkeypatch.setattr(S, "CPU_DMA_LATENCY", str(tmp_path / "missing" / "cpu_dma_latency"))
+    rep = {r["step"]: r for r in S.setup_realtime(0, -1, False, False, cpu_latency_us=0)}
+    r = rep["cpu_latency"]
+    assert not r["applied"]
+    assert "cpu_dma_latency" in r["detail"] and "No such file" in r["detail"] and "deploy.md" in r["detail"]
+    assert S._qos_fd == -1

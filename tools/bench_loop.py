@@ -77,7 +77,8 @@ def bench(config: str, seconds: float, rt: bool) -> dict[str, Any]:
     sub = sub_ctx.socket(zmq.PULL)                # the front-end's end, read only at the end
     sub.setsockopt(zmq.RCVHWM, ring + 1000)
     sub.connect(C.endpoints(runtime)[1])
-    report = setup_realtime(cfg.rt.fifo_priority, cfg.rt.cpu, cfg.rt.mlockall, cfg.rt.gc_freeze) if rt else []
+    report = setup_realtime(cfg.rt.fifo_priority, cfg.rt.cpu, cfg.rt.mlockall, cfg.rt.gc_freeze,
+                            cfg.rt.cpu_latency_us) if rt else []
     try:
         svc.run_ticks(int(0.3 / period_s))       # settle, let the subscription through
         for req in ({"cmd": "enable"}, {"cmd": "sine", "amplitude": 1e-3, "frequency": 2.0}):

@@ -152,7 +152,7 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
     aborted = ""
     try:
         if rt is not None:
-            rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze)
+            rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze, rt.cpu_latency_us)
         axis.enable()
         t0 = now_ns() + T
         k = 0

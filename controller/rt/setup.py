@@ -1,6 +1,6 @@
 """Best-effort real-time set-up of a loop process (SCHED_FIFO, CPU affinity, mlockall,
-gc.freeze + gc.disable), each step reported as applied or refused, never silently
-assumed; and its undoing.
+gc.freeze + gc.disable, a CPU wake-up latency request), each step reported as applied
+or refused, never silently assumed; and its undoing.
 """
 
 from __future__ import annotations
@@ -8,7 +8,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import glob
 import os
+import struct
 from typing import Any
 
 MCL_CURRENT = 1
@@ -24,9 +26,70 @@ def _mlockall() -> tuple[bool, str]:
     return True, "MCL_CURRENT|MCL_FUTURE"
 
 
-def setup_realtime(fifo_priority: int, cpu: int, mlockall: bool, gc_freeze: bool) -> list[dict[str, Any]]:
+#: Linux PM QoS: while a process holds this device open with an int32 written to it, no
+#: CPU enters an idle state whose exit latency [us] is above that value (what cyclictest
+#: does by default). Closing it, or the process ending in any way, drops the request.
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+CPUIDLE_GLOB = "/sys/devices/system/cpu/cpu{cpu}/cpuidle/state*"
+_qos_fd = -1
+
+
+def _idle_states(cpu: int) -> list[tuple[str, int]]:
+    """(name, exit latency [us]) of the idle states cpuidle offers on `cpu` (empty: no
+    cpuidle driver, e.g. a VM guest that halts, where the request changes nothing)."""
+    out = []
+    for d in sorted(glob.glob(CPUIDLE_GLOB.format(cpu=max(cpu, 0)))):
+        try:
+            with open(os.path.join(d, "name")) as fn, open(os.path.join(d, "latency")) as fl:
+                out.append((fn.read().strip(), int(fl.read().strip())))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def hold_cpu_latency(max_us: int, cpu: int = -1) -> tuple[bool, str]:
+    """Ask the kernel to keep every CPU out of idle states that take longer than
+    `max_us` to wake from, until release_cpu_latency() or the process ends. The deep
+    C-states of a PC take 50-200 us to leave: one such wake-up is a third of the 400 us
+    period. (applied, detail naming the idle states it rules out)."""
+    global _qos_fd
+    release_cpu_latency()
+    states = _idle_states(cpu)
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    except OSError as exc:
+        return False, (f"{CPU_DMA_LATENCY}: {exc.strerror}; without it the CPU may sleep in deep idle states "
+                       f"between ticks (docs/deploy.md: a udev rule or tuned's latency-performance profile)")
+    try:
+        os.write(fd, struct.pack("=i", max_us))
+    except OSError as exc:
+        os.close(fd)
+        return False, f"{CPU_DMA_LATENCY}: writing {max_us} us: {exc.strerror}"
+    _qos_fd = fd
+    if not states:
+        where = "no cpuidle driver on this machine: nothing to rule out (a VM guest halts its vCPU instead)"
+    else:
+        ruled = [f"{n} ({lat} us)" for n, lat in states if lat > max_us]
+        where = ("rules out " + ", ".join(ruled)) if ruled else "no idle state is deeper than that"
+    return True, f"at most {max_us} us to wake ({CPU_DMA_LATENCY} held open): {where}"
+
+
+def release_cpu_latency() -> None:
+    """Drop the latency request (the kernel drops it too when the process ends)."""
+    global _qos_fd
+    fd, _qos_fd = _qos_fd, -1
+    if fd >= 0:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+
+def setup_realtime(fifo_priority: int, cpu: int, mlockall: bool, gc_freeze: bool,
+                   cpu_latency_us: int = -1) -> list[dict[str, Any]]:
     """Apply what can be applied. Returns one record per step:
-    {"step": ..., "applied": bool, "detail": ...}; the caller logs them."""
+    {"step": ..., "applied": bool, "detail": ...}; the caller logs them.
+    `cpu_latency_us` >= 0: hold that wake-up latency request (hold_cpu_latency)."""
     out: list[dict[str, Any]] = []
 
     def rec(step: str, applied: bool, detail: str) -> None:
@@ -63,6 +126,10 @@ def setup_realtime(fifo_priority: int, cpu: int, mlockall: bool, gc_freeze: bool
         rec("gc_freeze", True, f"gc.freeze() + gc.disable(); {gc.get_freeze_count()} objects frozen")
     else:
         rec("gc_freeze", False, "not requested")
+    if cpu_latency_us >= 0:
+        rec("cpu_latency", *hold_cpu_latency(cpu_latency_us, cpu))
+    else:
+        rec("cpu_latency", False, "not requested (cpu_latency_us = -1)")
     return out
 
 
@@ -72,6 +139,7 @@ def undo_realtime() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
+    release_cpu_latency()
     gc.enable()
 
 

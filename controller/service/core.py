@@ -457,7 +457,7 @@ class Service:
                      clock=type(self.clock).__name__, pid=os.getpid())
             if self.realtime:
                 rt = self.cfg.rt
-                self.rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze)
+                self.rt_report = setup_realtime(rt.fifo_priority, rt.cpu, rt.mlockall, rt.gc_freeze, rt.cpu_latency_us)
                 for r in self.rt_report:
                     (log.info if r["applied"] else log.warning)("rt_setup", **r)
             if seconds is not None and seconds > 0:
