@@ -239,8 +239,31 @@ def is_local_endpoint(endpoint: str) -> bool:
         return False                                   # "*", an interface name, a host name
 
 
+def endpoint_problem(endpoint: str) -> str:
+    """What is wrong with an endpoint the service would bind ("" = nothing): libzmq takes
+    tcp://HOST:99999 and binds some other port, so the port is checked here."""
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return "" if endpoint.split("://", 1)[1] else "no path after the scheme"
+    if not endpoint.startswith("tcp://"):
+        return "the service binds tcp://HOST:PORT or ipc://PATH only"
+    hostport = endpoint[len("tcp://"):].split(";")[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host.strip("[]"):
+        return "expected tcp://HOST:PORT"
+    if port == "*":
+        return ""                                      # any free port (tests, benchmarks)
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        return f"port {port!r} is not a TCP port (1-65535, or * or 0 for any free one)"
+    return ""
+
+
 def check_endpoints(endpoints: dict[str, str], keyed: bool, where: str) -> None:
-    """ConfigError naming the endpoint unless it is local or the service has keys."""
+    """ConfigError naming the endpoint unless it is well formed and local, or the
+    service has keys."""
+    for key, ep in endpoints.items():
+        problem = endpoint_problem(ep)
+        if problem:
+            raise ConfigError(f"{where}: [zmq] {key} = {ep!r}: {problem}")
     if keyed:
         return
     for key, ep in endpoints.items():

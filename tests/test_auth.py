@@ -53,6 +53,37 @@ def test_which_endpoints_are_local(ep, local):
     assert is_local_endpoint(ep) is local
 
 
+@pytest.mark.parametrize("ep, words", [
+    ("tcp://127.0.0.1:99999", "not a TCP port"), ("tcp://127.0.0.1:65536", "not a TCP port"),
+    ("tcp://127.0.0.1:55x", "not a TCP port"), ("tcp://127.0.0.1", "HOST:PORT"), ("tcp://:5555", "HOST:PORT"),
+    ("udp://127.0.0.1:5555", "tcp://HOST:PORT or ipc://PATH"), ("ipc://", "no path"),
+])
+def test_a_malformed_endpoint_is_refused_naming_it_keys_or_not(ep, words):
+    """libzmq binds tcp://127.0.0.1:99999 to some other port without a word: a client
+    then finds nothing where the config says."""
+    for keyed in (False, True):
+        with pytest.raises(ConfigError) as e:
+            deploy_config.check_endpoints({"command": ep}, keyed, "x.toml")
+        assert f"[zmq] command = {ep!r}" in str(e.value) and words in str(e.value)
+    deploy_config.check_endpoints({"command": "tcp://127.0.0.1:*", "telemetry": "ipc:///tmp/t"}, False, "x.toml")
+
+
+def test_a_port_already_taken_is_a_clear_start_up_error(tmp_path):
+    ctx = zmq.Context()
+    holder = ctx.socket(zmq.REP)
+    port = holder.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "serve", "--config", str(sim_config(tmp_path)),
+                            "--command", f"tcp://127.0.0.1:{port}", "--telemetry", "tcp://127.0.0.1:*",
+                            "--seconds", "5", "--no-rt"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    finally:
+        holder.close(0)
+        ctx.term()
+    assert r.returncode == 2, r.stderr[-2000:]
+    line = [ln for ln in r.stderr.splitlines() if "cannot bind" in ln]
+    assert line and "Address already in use" in line[0] and f":{port}" in line[0] and "ss -ltnp" in line[0]
+
+
 def test_a_non_loopback_bind_without_keys_is_refused_saying_what_to_add(tmp_path):
     ok = sim_config(tmp_path)                           # the tests' copy of config/sim.toml
     cfg = tmp_path / "c.toml"

@@ -542,7 +542,9 @@ def main(argv: list[str] | None = None) -> int:
         fe = FrontEnd(cfg, args.runtime_dir, log, stream)
     except zmq.ZMQError as exc:
         log.error("frontend_bind_failed", error=str(exc), command=z.command, telemetry=z.telemetry)
-        print(f"nctf serve: front-end cannot bind: {exc}", file=sys.stderr)
+        hint = (" (another nctf serve, or another program, holds that port: `ss -ltnp` shows which; "
+                "or give --command / --telemetry another one)") if exc.errno == zmq.EADDRINUSE else ""
+        print(f"nctf serve: front-end cannot bind: {exc}{hint}", file=sys.stderr)
         return 2
     except NctfError as exc:                           # a key or allow-list file: named in the message
         log.error("frontend_keys_failed", error=str(exc))
