@@ -200,7 +200,8 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
             table = hw["hw"]
         else:
             raise ConfigError(f"{where} [loop]: backend = \"hw\" needs a [hw] table or key 'hw_file'")
-        from drivers.config import hw_config
+        from drivers.config import hw_config, with_resolved_paths
+        table = with_resolved_paths(table, Path(hw_path).parent)
         hw_config(table, f"{hw_path} [hw]")   # strict check now: fail at start-up naming file and key
         out = _replace(out, hw_table=dict(table), hw_path=hw_path)
     elif "hw" in data:

@@ -6,6 +6,7 @@ ConfigError naming it) by hal.config.from_mapping.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 from hal.config import from_mapping, rng
@@ -79,6 +80,18 @@ class AmplifierConfig:
 class HwConfig:
     interferometer: InterferometerConfig = field(default_factory=InterferometerConfig)
     amplifier: AmplifierConfig = field(default_factory=AmplifierConfig)
+
+
+def with_resolved_paths(section: dict[str, Any], base_dir: str | Path) -> dict[str, Any]:
+    """The [hw] table with its file paths ([amplifier] eds) made absolute against
+    `base_dir`, the directory of the file the table is in: as every path in a config
+    file, never the working directory of whoever starts the service."""
+    amp = section.get("amplifier")
+    eds = amp.get("eds") if isinstance(amp, dict) else None
+    if not isinstance(eds, str) or not eds:
+        return section
+    path = Path(eds).expanduser()
+    return {**section, "amplifier": {**amp, "eds": str(path if path.is_absolute() else Path(base_dir) / path)}}
 
 
 def hw_config(section: dict[str, Any], where: str = "[hw]") -> HwConfig:

@@ -70,7 +70,12 @@ DEFAULT_EDS = bundled("eds/nctf-emu-vcm.eds")
 def load_emulator_config(path: str | Path) -> EmulatorFile:
     """`path` is a file, or the name of a bundled config ("emulator", config.resolve)."""
     path = resolve_config(path, missing_ok=True)
-    return from_mapping(EmulatorFile, read_toml(path), str(path))
+    out = from_mapping(EmulatorFile, read_toml(path), str(path))
+    if out.emulator.eds:            # relative to the config file, as every path in one
+        eds = Path(out.emulator.eds).expanduser()
+        out = dataclasses.replace(out, emulator=dataclasses.replace(
+            out.emulator, eds=str(eds if eds.is_absolute() else path.parent / eds)))
+    return out
 
 
 def _loopback_only(host: str, what: str) -> None:

@@ -86,6 +86,28 @@ def test_hw_table_is_checked_strictly_at_load(tmp_path):
     assert "hw-x.toml" in str(ei.value) and "baud_rate" in str(ei.value)
 
 
+def test_an_eds_path_is_relative_to_the_file_it_is_written_in_not_the_working_directory(tmp_path, monkeypatch):
+    """[hw.amplifier] eds and [emulator] eds, as every path in a config file: a service
+    started from / by systemd and a technician in their home directory read the same EDS."""
+    from sim_backend.emulator import load_emulator_config
+    d = tmp_path / "conf"
+    (d / "eds").mkdir(parents=True)
+    hw = (ROOT / "config" / "hw-emulated.toml").read_text()
+    assert 'eds = ""' in hw
+    write(d, hw.replace('eds = ""', 'eds = "eds/drive.eds"', 1), "hw-x.toml")
+    p = write(d, (ROOT / "config" / "emulated.toml").read_text().replace("hw-emulated.toml", "hw-x.toml"))
+    emu = write(d, (ROOT / "config" / "emulator.toml").read_text().replace('eds = ""', 'eds = "eds/drive.eds"', 1),
+                "emu.toml")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert dc.load(p).hw_table["amplifier"]["eds"] == str(d / "eds" / "drive.eds")
+    assert load_emulator_config(emu).emulator.eds == str(d / "eds" / "drive.eds")
+    # an absolute path stays as it is
+    write(d, hw.replace('eds = ""', f'eds = "{tmp_path}/x.eds"', 1), "hw-x.toml")
+    assert dc.load(p).hw_table["amplifier"]["eds"] == f"{tmp_path}/x.eds"
+
+
 def test_serve_refuses_to_start_on_a_bad_file(tmp_path):
     p = write(tmp_path, SIM.replace("[zmq]", "[zmq]\nhwm = 5", 1))
     out = subprocess.run([sys.executable, "-m", "tools.cli", "serve", "--config", str(p)], cwd=ROOT,
