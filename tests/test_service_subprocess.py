@@ -43,12 +43,12 @@ def sim_config(tmp_path: Path) -> Path:
 
 
 class Server:
-    def __init__(self, tmp_path: Path, *extra: str, new_session: bool = False) -> None:
+    def __init__(self, tmp_path: Path, *extra: str, new_session: bool = False, env: dict | None = None) -> None:
         self.log = tmp_path / f"serve-{time.monotonic_ns()}.log"
         self.proc = subprocess.Popen(
             NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(self.log), *extra],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=new_session)
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=new_session, env=env)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             ev = self.find("listening")
@@ -193,6 +193,42 @@ def test_a_signal_to_the_whole_process_group_is_a_clean_stop_exit_0(tmp_path, si
     assert srv.proc.wait(30) == 0
     fin = assert_safe_final_state(srv, 0)
     assert fin["reason"] == sig.name
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_serve_killed_with_sigkill_leaves_its_runtime_dir_which_the_next_one_removes(tmp_path):
+    """SIGKILL gives the launcher no chance to clean its sockets and trajectory slots
+    (memory, on /dev/shm); its core and front-end die with it (PR_SET_PDEATHSIG). The
+    next `nctf serve` removes that directory, and only directories of launchers gone."""
+    run = tmp_path / "run"
+    run.mkdir(mode=0o700)
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(run)}
+    unmarked = run / "nctf-unmarked"                   # no owner: an in-process service's, left alone
+    unmarked.mkdir()
+    srv = Server(tmp_path, env=env)
+    left = [d for d in run.glob("nctf-*") if (d / "owner").exists()]
+    assert len(left) == 1, list(run.iterdir())
+    left = left[0]
+    pids = [srv.find("core_started")["pid"], srv.find("frontend_started")["pid"]]
+    srv.proc.kill()
+    srv.proc.wait(10)
+    deadline = time.monotonic() + 15
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_running(p) for p in pids), "core or front-end outlived its launcher"
+    assert left.exists() and any(left.iterdir())       # nobody left to remove it
+    srv2 = Server(tmp_path, "--seconds", "1", env=env)
+    assert srv2.proc.wait(30) == 0
+    assert not left.exists() and unmarked.exists()
+    assert srv2.find("stale_runtime_dir_removed")["path"] == str(left)
+    assert sorted(run.iterdir()) == [unmarked]         # and its own is gone at its end
 
 
 def test_normal_end_leaves_it_disabled(tmp_path):

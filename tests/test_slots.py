@@ -163,3 +163,33 @@ def test_the_core_plays_a_slot_in_place_and_refuses_a_stale_request(tmp_path):
         front.close()
         ctx.term()
         ch.close(0)
+
+
+def test_stale_runtime_dirs_are_those_of_launchers_gone_never_of_running_ones(tmp_path):
+    """remove_stale_dirs(): a mark names one process by pid and start time, so a later
+    process that got the same pid does not keep a dead launcher's directory, and a
+    running launcher's directory is never removed."""
+    import subprocess
+    import sys
+    from controller.service import channel as C
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        def marked(name, text):
+            d = tmp_path / name
+            d.mkdir()
+            (d / C.OWNER_NAME).write_text(text)
+            (d / "core-in").write_bytes(b"")
+            return d
+        running = marked("nctf-running", f"{live.pid} {C._start_time(live.pid)}\n")
+        reused = marked("nctf-reused", f"{live.pid} 1\n")           # same pid, another process
+        gone = marked("nctf-gone", "999999999 5\n")
+        garbled = marked("nctf-garbled", "not a pid\n")             # not ours to judge: left
+        mine = C.private_dir(str(tmp_path), owner=True)
+        removed = C.remove_stale_dirs(tmp_path)
+        assert sorted(removed) == sorted([str(reused), str(gone)])
+        assert running.exists() and garbled.exists() and mine.exists()
+        assert not reused.exists() and not gone.exists()
+    finally:
+        live.kill()
+        live.wait()
+    assert C.remove_stale_dirs(tmp_path) == [str(running)]            # its launcher is gone now

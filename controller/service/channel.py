@@ -42,16 +42,59 @@ IN_NAME = "core-in"
 OUT_NAME = "core-out"
 
 
-def private_dir(base: str | None = None) -> Path:
+OWNER_NAME = "owner"     # in a launcher's runtime directory: "pid starttime" of that launcher
+
+
+def _start_time(pid: int) -> str:
+    """The process's start time in clock ticks since boot (/proc/PID/stat field 22): with
+    the pid it names one process, never a later one that reused the pid. "" if gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat_line = f.read().decode("ascii", "replace")
+    except OSError:
+        return ""
+    return stat_line.rsplit(")", 1)[-1].split()[19]
+
+
+def private_dir(base: str | None = None, owner: bool = False) -> Path:
     """A fresh directory only this user can enter (0700) for the ipc sockets and the
     trajectory slots: in $XDG_RUNTIME_DIR, else /dev/shm (both tmpfs: the slots are
-    memory, never written back to a disk), else the temporary directory."""
+    memory, never written back to a disk), else the temporary directory. `owner`: mark
+    it as this process's (OWNER_NAME), so that remove_stale_dirs() can tell it is left
+    over once this process is gone without removing it (killed with SIGKILL)."""
     root = base or os.environ.get("XDG_RUNTIME_DIR") or None
     if root is None and os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK | os.X_OK):
         root = "/dev/shm"
     d = Path(tempfile.mkdtemp(prefix="nctf-", dir=root))
     os.chmod(d, stat.S_IRWXU)
+    if owner:
+        pid = os.getpid()
+        (d / OWNER_NAME).write_text(f"{pid} {_start_time(pid)}\n")
     return d
+
+
+def remove_stale_dirs(root: str | Path) -> list[str]:
+    """Remove this user's runtime directories in `root` whose owning launcher is gone
+    (a `nctf serve` killed with SIGKILL leaves its sockets and trajectory slots, which
+    are memory on /dev/shm). Directories without an owner mark (in-process services,
+    benchmarks) and those of running launchers are left alone. Returns the removed paths."""
+    import shutil
+    removed = []
+    uid = os.getuid()
+    for d in Path(root).glob("nctf-*"):
+        try:
+            if not d.is_dir() or d.is_symlink() or d.stat().st_uid != uid:
+                continue
+            pid_s, _, start = (d / OWNER_NAME).read_text().strip().partition(" ")
+            pid = int(pid_s)
+        except (OSError, ValueError):
+            continue
+        if pid == os.getpid() or (_start_time(pid) == start and start):
+            continue                                   # its launcher runs
+        shutil.rmtree(d, ignore_errors=True)
+        if not d.exists():
+            removed.append(str(d))
+    return removed
 
 
 def endpoints(runtime_dir: str | Path) -> tuple[str, str]:

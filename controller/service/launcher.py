@@ -39,7 +39,8 @@ class Launcher:
         self.telemetry = telemetry
         self.log_file = log_file
         self.realtime = realtime
-        self.runtime_dir = C.private_dir()
+        self.runtime_dir = C.private_dir(owner=True)
+        self.stale_removed = C.remove_stale_dirs(self.runtime_dir.parent)   # left by a launcher killed with SIGKILL
         self.core: subprocess.Popen | None = None
         self.front: subprocess.Popen | None = None
         self.stop_signal = 0
@@ -99,6 +100,8 @@ class Launcher:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGHUP, self._on_hup)
+        for d in self.stale_removed:
+            self._log("stale_runtime_dir_removed", path=d)
         try:
             if not self.start_core():
                 if self.stop_signal and self.core is not None and self.core.returncode == 0:
