@@ -110,7 +110,16 @@ def with_overrides(obj: T, overrides: dict[str, Any], where: str = "command line
     a file's (dataclasses.replace would skip the ranges and types)."""
     if not overrides:
         return obj
-    return from_mapping(type(obj), {**dataclasses.asdict(obj), **overrides}, where, prefix)
+    cls = type(obj)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{prefix}{unknown[0]}'; known keys: {', '.join(sorted(fields))}")
+    hints = typing.get_type_hints(cls)
+    # only the new values are checked (the others were, when obj was made: re-checking
+    # them from asdict() would see its tuples where a file has lists)
+    checked = {k: _check_value(hints[k], v, where, prefix + k, dict(fields[k].metadata)) for k, v in overrides.items()}
+    return dataclasses.replace(obj, **checked)
 
 
 def from_mapping(cls: type[T], data: dict[str, Any], where: str = "<config>", prefix: str = "") -> T:
@@ -123,7 +132,7 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str = "<config>", pr
     if unknown:
         known = ", ".join(sorted(fields))
         raise ConfigError(
-            f"{where}: unknown key {prefix}{unknown[0]!r}" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
+            f"{where}: unknown key '{prefix}{unknown[0]}'" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
             + f"; known keys: {known}"
         )
     kwargs: dict[str, Any] = {}

@@ -129,3 +129,18 @@ def test_a_stall_limit_not_below_the_drives_watchdog_is_refused_before_any_devic
     with pytest.raises(ConfigError) as ei:
         Service(bad, realtime=False)          # no emulator runs: it must fail before opening anything
     assert "max_stall_s" in str(ei.value) and "watchdog_timeout_s" in str(ei.value)
+
+
+def test_overrides_are_checked_as_the_file_and_keep_the_rest():
+    """hal.config.with_overrides on a table with tuple-valued keys (what asdict gives)."""
+    from drivers.config import hw_config
+    from hal.config import with_overrides
+    from hal.config import read_toml
+    amp = hw_config(read_toml(ROOT / "config" / "hw-emulated.toml")["hw"]).amplifier
+    out = with_overrides(amp, {"node_id": 5, "port": 29999}, prefix="amplifier.")
+    assert (out.node_id, out.port) == (5, 29999)
+    assert out.rpdo1_mapping == amp.rpdo1_mapping and out.watchdog_timeout_s == amp.watchdog_timeout_s
+    with pytest.raises(ConfigError, match=r"amplifier\.node_id"):
+        with_overrides(amp, {"node_id": 0}, prefix="amplifier.")
+    with pytest.raises(ConfigError, match=r"unknown key 'amplifier\.nodeid'"):
+        with_overrides(amp, {"nodeid": 5}, prefix="amplifier.")

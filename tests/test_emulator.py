@@ -292,6 +292,15 @@ def test_nctf_drive_inspect_reads_and_changes_nothing(emu, tmp_path):
     text = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert "identity: device type 0x00020192" in text.stdout and "RPDO1" in text.stdout, text.stderr
+    # the overrides a technician tries first: the node id and the port (a regression of
+    # with_overrides once refused every override of this table, which holds tuples)
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc), "--node-id", "1",
+                        "--port", str(emu.can_port), "--json"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and json.loads(r.stdout)["vendor_id"] == 0x4E435446, r.stderr
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "drive", "inspect", "--config", str(svc), "--node-id", "5"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "node 5" in r.stderr and "0x1000" in r.stderr, r.stderr
+    assert "must be a list" not in r.stderr
 
 
 def test_the_board_on_raw_tcp_is_the_same_board_as_on_the_pty():
