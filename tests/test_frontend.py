@@ -85,6 +85,76 @@ def test_a_flooding_client_gets_busy_and_every_request_is_answered(tmp_path):
         srv.stop()
 
 
+def test_an_estop_gets_past_every_load_limit(tmp_path):
+    """The client, rate and queue limits protect the service; they must never keep a stop
+    out. A client over its rate and a new client beyond max_clients both stop the stage.
+    (Generous timeouts: a starved front-end answers late, which is not what this is about.)"""
+    try:
+        from tests.test_service_subprocess import sim_config
+    except ImportError:  # pragma: no cover
+        from test_service_subprocess import sim_config
+    cfg = sim_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("[zmq]\n", "[zmq]\nmax_clients = 4\nclient_burst = 10\nclient_rate_hz = 50.0\n", 1))
+    srv = Server(tmp_path)
+    ctx = zmq.Context()
+    rc = None
+
+    def dealer():
+        d = ctx.socket(zmq.DEALER)
+        d.setsockopt(zmq.LINGER, 0)
+        d.connect(srv.command)
+        return d
+
+    def moving(c):
+        c.reset() if c.status()["state"] == "fault" else None
+        c.enable()
+        c.sine(0.2e-3, 1.0)
+        wait_for(lambda: abs(c.status()["i"]) > 0.0, 30, "current in the coil")
+
+    try:
+        with Client(srv.command, srv.telemetry, timeout_s=30) as c:         # client 1 of 4
+            moving(c)
+            # a client over its rate: busy for a ping, an estop still goes through
+            a = dealer()                                                  # client 2
+            for j in range(100):
+                a.send(msgpack.packb({"cmd": "ping", "id": j}))
+            codes = []
+            while len(codes) < 100 and a.poll(30000):
+                r = msgpack.unpackb(a.recv())
+                codes.append("ok" if r["ok"] else r["error"]["code"])
+            assert P.BUSY in codes
+            a.send(msgpack.packb({"cmd": "estop", "id": "stop-1"}))
+            assert a.poll(30000)
+            r = msgpack.unpackb(a.recv())
+            assert r["ok"] and r["id"] == "stop-1", r
+            st = wait_for(lambda: (lambda s: s if s["state"] == "fault" else None)(c.status()), 30, "the estop")
+            assert st["fault"] == "estop" and st["i"] == 0.0
+            moving(c)
+            # max_clients: two more clients fill the table, a fifth one gets busy for a ping ...
+            others = [dealer(), dealer()]                                 # clients 3, 4
+            for d in others:
+                d.send(msgpack.packb({"cmd": "ping", "id": 0}))
+                assert d.poll(30000) and msgpack.unpackb(d.recv())["ok"]
+            late = dealer()
+            late.send(msgpack.packb({"cmd": "ping", "id": 1}))
+            assert late.poll(30000)
+            r = msgpack.unpackb(late.recv())
+            assert not r["ok"] and r["error"]["code"] == P.BUSY and "max_clients" in r["error"]["message"]
+            # ... and its estop stops the stage
+            late.send(msgpack.packb({"cmd": "estop", "id": 2}))
+            assert late.poll(30000)
+            r = msgpack.unpackb(late.recv())
+            assert r["ok"] and r["id"] == 2, r
+            st = wait_for(lambda: (lambda s: s if s["state"] == "fault" else None)(c.status()), 30, "the estop")
+            assert st["fault"] == "estop" and st["i"] == 0.0
+        rc = srv.stop()
+    finally:
+        ctx.destroy(0)
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+    assert rc == 0
+
+
 def test_a_subscriber_that_does_not_read_loses_only_its_own_messages(tmp_path):
     srv = Server(tmp_path)
     ctx = zmq.Context()

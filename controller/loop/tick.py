@@ -57,6 +57,7 @@ class ControlLoop:
 
     def disable(self) -> None:
         self.axis.disable()
+        self.current_a = 0.0                 # what the amplifier now carries (status `i`)
         self.reference.reset(self.x_m)
 
     def set_law(self, law: Law) -> None:

@@ -38,6 +38,10 @@ K_EVT = b"evt"     # core -> front: [K_EVT, msgpack {kind, t, ...}]
 K_STA = b"sta"     # core -> front: [K_STA, msgpack status]
 K_LOG = b"log"     # core -> front: [K_LOG, one log line, msgpack (logs.CORE_PROCESSORS)]
 
+#: room in the front-end -> core queue kept for estop beyond [zmq] pending_max: the
+#: load limits never keep a stop out (controller.service.frontend.FrontEnd.handle)
+ESTOP_RESERVE = 16
+
 IN_NAME = "core-in"
 OUT_NAME = "core-out"
 

@@ -31,7 +31,7 @@ from controller.loop.trajectory import Buffered, Move, Sine, Step, Stop, spline_
 from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import setup_realtime, undo_realtime
 from controller.service.build import build_feedforward, build_laws, ranges_of
-from controller.service.channel import K_REQ, CoreChannel
+from controller.service.channel import ESTOP_RESERVE, K_REQ, CoreChannel
 from controller.service.slots import SlotError
 from controller.service import logs
 from controller.service import protocol as P
@@ -279,6 +279,7 @@ class Service:
 
     def _estop(self, a: dict, t_next: float) -> dict[str, Any]:
         self.supervisor.estop()
+        self.loop.current_a = 0.0            # disabled now: status `i` says so before the next tick
         self.reference.hold(self.loop.x_m)
         return {}
 
@@ -808,7 +809,7 @@ def core_main(argv: list[str] | None = None) -> int:
     cfg = deploy_config.load(args.config)
     _fixed_mmap_threshold()
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
-    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
+    ch = CoreChannel(args.runtime_dir, in_hwm=cfg.zmq.pending_max + ESTOP_RESERVE, io_cpus=_io_cpus(cfg.rt.cpu, not args.no_rt),
                      trajectory_points_max=cfg.commands.trajectory_points_max)
     writer, log = core_logger(ch, stream, cfg.log.level)
 

@@ -32,6 +32,7 @@ from controller.loop.trajectory import spline_coefficients
 from controller.service.build import build_feedforward, ranges_of
 from controller.service import auth as A
 from controller.service import channel as C
+from controller.service.channel import ESTOP_RESERVE
 from controller.service import logs
 from controller.service import protocol as P
 from controller.service.slots import SlotBook, SlotError
@@ -76,7 +77,7 @@ class FrontEnd:
         self.enforce_control = self.auth.keyed       # without keys every client is `local`: no one to share with
         self.command_endpoint, self.telemetry_endpoint = self.z.command, self.z.telemetry
         self._bind_client_sockets()
-        self.core = C.FrontChannel(runtime_dir, self.ctx, in_hwm=self.z.pending_max)
+        self.core = C.FrontChannel(runtime_dir, self.ctx, in_hwm=self.z.pending_max + ESTOP_RESERVE)
         self.status: dict[str, Any] = {"state": "inactive"}
         self.core_seen_s = 0.0
         self.core_ever_seen = False
@@ -183,7 +184,8 @@ class FrontEnd:
             self._audit(None, A.Auth.address(last), "?", None, P.FORBIDDEN, "key not on the allow-list")
             self._reply(env, P.error_reply(P.peek_id(raw), P.FORBIDDEN, "this key is not (or no longer) on the allow-list"))
             return
-        why = self._client_ok(env[0], now_s)
+        estop = P.is_estop(raw)                         # past every load limit below (ESTOP_RESERVE)
+        why = "" if estop else self._client_ok(env[0], now_s)
         if why:
             self.counters["busy"] += 1
             self._count(who, "busy")
@@ -216,7 +218,7 @@ class FrontEnd:
                 self._count(who, "queries")
             self._reply(env, self._answer_here(who, address, req, now_s))
             return
-        if len(self.pending) >= self.z.pending_max:
+        if len(self.pending) >= self.z.pending_max + (ESTOP_RESERVE if estop else 0):
             self.counters["busy"] += 1
             self._count(who, "busy")
             self._reply(env, P.error_reply(rid, P.BUSY, f"{len(self.pending)} requests wait for the core, "

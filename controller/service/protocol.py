@@ -132,6 +132,19 @@ def peek_id(raw: bytes) -> Any:
         return None
 
 
+def is_estop(raw: bytes) -> bool:
+    """A small request whose cmd is "estop" (never raises): the front-end lets it past
+    every load limit (clients, rate, queue), which exist to protect the service, not to
+    keep a stop out."""
+    if len(raw) > PEEK_ID_MAX_BYTES:
+        return False
+    try:
+        obj = msgpack.unpackb(raw, raw=False, strict_map_key=False)
+    except Exception:  # noqa: BLE001 - any bytes at all
+        return False
+    return isinstance(obj, dict) and obj.get("cmd") == "estop"
+
+
 def _finite(name: str, v: Any) -> float:
     if not _is_number(v):
         raise ProtocolError(BAD_ARGUMENT, f"{name!r} must be a number, got {type(v).__name__}")
