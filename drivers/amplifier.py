@@ -127,6 +127,7 @@ class Amplifier:
         self._expect_operational = False
         self._last_hb_s = 0.0
         self._fault_detail = ""        # latched by the frame handler
+        self.reset_refusal = ""        # why the last fault_reset() failed, when not the statusword
         self.tpdo_done = True
         self.deadline = 0.0
         # last values seen
@@ -430,6 +431,7 @@ class Amplifier:
 
         bus = self._require_bus()
         self._expect_enabled = False
+        self.reset_refusal = ""
         self.drain()
         if self.nmt_state != f.HB_OPERATIONAL:
             bus.send(can.Message(arbitration_id=f.NMT_ID, data=f.nmt(f.NMT_START, self.node), is_extended_id=False))
@@ -448,12 +450,22 @@ class Amplifier:
                     sw = self._cycle_blocking(f.CW_SHUTDOWN, "fault reset (after)")
             else:
                 sw = self.statusword
-        except HalError:
+        except HalError as exc:                 # no answer: the drive is off the bus or silent
+            msg = str(exc)
+            self.reset_refusal = msg.removeprefix(f"{self.device}: ")
+            return False
+        # the heartbeat is heard in every drain, the fault's ticks and the cycles above
+        # included: one older than the limit now is a cause that persists (the drive is
+        # silent or no longer produces it), not something a reset may forgive
+        hb_age_s = time.perf_counter() - self._last_hb_s
+        if hb_age_s > self._hb_max_age_s:
+            self._fault_detail = D_HB_AGE
+            self.reset_refusal = (f"no heartbeat from the drive for {hb_age_s:.2f} s "
+                                  f"(heartbeat_max_age_s = {self._hb_max_age_s:g} s)")
             return False
         self._fault_detail = ""
         self._awaiting = False
         self._misses = 0
-        self._last_hb_s = time.perf_counter()
         self._expect_operational = True
         return not f.sw_fault(sw)
 

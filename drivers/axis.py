@@ -143,7 +143,8 @@ class HwAxis(Axis):
             self.fault_detail = str(exc)
             return False
         if not amp.fault_reset():
-            self.fault_detail = f"{amp.device}: still in fault ({amp._sw_text()}, {amp._emcy_text()})"
+            self.fault_detail = (f"{amp.device}: {amp.reset_refusal}" if amp.reset_refusal else
+                                 f"{amp.device}: still in fault ({amp._sw_text()}, {amp._emcy_text()})")
             return False
         ifm.resync()
         return True

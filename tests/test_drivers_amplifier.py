@@ -461,6 +461,13 @@ def test_stale_heartbeat_is_an_actuator_fault(drive_factory):
         wait_for(lambda: amp.exchange(f.CW_ENABLE_OPERATION, 0.2) == FAULT_ACTUATOR, what="the heartbeat age fault")
         assert amp.detail == D_HB_AGE
         wait_for(lambda: drive.rpdos[-1] == (f.CW_SHUTDOWN, 0), what="zero current + shutdown")
+        # the cause persists: a reset is refused, naming it (it once forgave the silence
+        # and the next enable switched the amplifier on until the age fault came again)
+        assert not amp.fault_reset()
+        assert "no heartbeat from the drive for" in amp.reset_refusal and amp.detail == D_HB_AGE
+        drive.node.nmt.start_heartbeat(50)                        # the drive produces it again
+        wait_for(lambda: amp.fault_reset(), what="a reset accepted once the heartbeat is back")
+        assert amp.reset_refusal == ""
     finally:
         amp.close()
 
