@@ -72,6 +72,10 @@ class RtSection:
     core_status_hz: float = field(default=50.0, metadata=rng(1.0, 1000.0))
     #: pin the front-end process to this CPU; -1: do not pin
     frontend_cpu: int = field(default=-1, metadata=rng(-1, 1023))
+    #: the front-end's nice value (SCHED_OTHER, its threads and zmq's): below 0 it keeps
+    #: answering status and estop while other programs load the machine; needs
+    #: CAP_SYS_NICE (refused: logged, it runs at its inherited value)
+    frontend_nice: int = field(default=-10, metadata=rng(-20, 19, "nice value of the front-end process"))
 
 
 @dataclass(frozen=True)

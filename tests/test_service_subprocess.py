@@ -231,6 +231,28 @@ def test_a_serve_killed_with_sigkill_leaves_its_runtime_dir_which_the_next_one_r
     assert sorted(run.iterdir()) == [unmarked]         # and its own is gone at its end
 
 
+def test_the_front_end_and_its_threads_run_at_the_configured_nice_value(tmp_path):
+    """[rt] frontend_nice (default -10): a loaded machine must not starve the process that
+    answers status and estop (helper review: 45 s without an answer at load 5). Every
+    thread of it, zmq's I/O threads included, has the value; without CAP_SYS_NICE the
+    refusal is logged."""
+    srv = Server(tmp_path)
+    try:
+        pid = srv.find("frontend_started")["pid"]
+        nice = {}
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            fields = (task / "stat").read_text().rsplit(")", 1)[-1].split()
+            nice[task.name] = int(fields[16])          # field 19 of proc(5): nice
+        assert len(nice) >= 2                           # the main thread and zmq's
+        if os.geteuid() == 0 or srv.find("frontend_nice"):
+            assert set(nice.values()) == {-10}, nice
+            assert srv.find("frontend_nice")["nice"] == -10
+        else:
+            assert srv.find("frontend_nice_refused")["nice"] == -10
+    finally:
+        assert srv.stop() == 0
+
+
 def test_normal_end_leaves_it_disabled(tmp_path):
     srv = Server(tmp_path, "--seconds", "1.5")
     ctx = zmq.Context()

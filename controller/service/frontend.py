@@ -535,6 +535,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stream = logs.configure(cfg.log.level, args.log_file if args.log_file is not None else cfg.log.file)
     log = logs.get("nctf.frontend")
+    # before any thread exists (zmq's I/O threads inherit it; on Linux the nice value is per thread)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, cfg.rt.frontend_nice)
+        log.info("frontend_nice", nice=os.getpriority(os.PRIO_PROCESS, 0))
+    except OSError as exc:
+        log.warning("frontend_nice_refused", nice=cfg.rt.frontend_nice, error=str(exc),
+                    running_at=os.getpriority(os.PRIO_PROCESS, 0))
     if cfg.rt.frontend_cpu >= 0 and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, {cfg.rt.frontend_cpu})
