@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from config import directory as bundled_config_dir, resolve as resolve_config
+from tools.argtypes import int_at_least, positive_float
 from controller.study.analysis_data import (agreement_data, agrees, design_summary, disturbance_data,
                                             phase_plane_data, pole_data, stability_data)
 
@@ -43,8 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--design", type=Path, default=None,
                         help="NCTF design TOML (default: the bundled config/design/sim-default.toml if it exists, else paper_design())")
     parser.add_argument("--controllers", type=Path, default=DEFAULT_CONTROLLERS, help="PDDO parameters TOML")
-    parser.add_argument("--grid", type=int, default=160, help="stability chart grid points per axis")
-    parser.add_argument("--beta-t", type=float, default=None, help="beta T of the stability chart (default: the design's)")
+    parser.add_argument("--grid", type=int_at_least(2), default=160, help="stability chart grid points per axis")
+    parser.add_argument("--beta-t", type=positive_float, default=None, help="beta T of the stability chart (default: the design's)")
 
 
 def _design(path: Path | None):

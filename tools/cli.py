@@ -45,8 +45,15 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[name][0])
     cmd_parser = argparse.ArgumentParser(prog=f"nctf {name}", description=COMMANDS[name][1])
     module.add_arguments(cmd_parser)
+    from tools.argtypes import allow_negative_numbers
+    allow_negative_numbers(cmd_parser)             # `nctf client step -1e-3`
     args = cmd_parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    from hal.errors import NctfError
+    try:
+        return int(module.run(args) or 0)
+    except NctfError as exc:                       # a file or value the command could not use: one line
+        print(f"nctf {name}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

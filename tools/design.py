@@ -22,9 +22,11 @@ from controller.design import session
 from controller.laws.design_data import save_design
 from hal.errors import DesignError, NctfError
 from hal import config as cfg
+from tools.argtypes import fraction, int_at_least, positive_float
 from sim_backend.params import StageParams
 
 DEFAULT_OUT = "config/design/sim-default.toml"
+DEFAULT_FIGURE = "docs/figures/design-nct.png"      # the committed design's figure (docs/design-procedure.md)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,25 +37,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default=None,
                    help="HAL backend: 'sim' without --config; with --config it must match the file's (default: the file's)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"design file to write (default {DEFAULT_OUT})")
-    p.add_argument("--figure", default="docs/figures/design-nct.png", help="PNG of the NCT and delta-block (Fig. 3a)")
+    p.add_argument("--figure", default=None,
+                   help=f"PNG of the NCT and delta-block (Fig. 3a); default: next to --out (OUT-nct.png), "
+                        f"{DEFAULT_FIGURE} for the default --out; '' = none")
     p.add_argument("--record", default=None, metavar="FILE.npz",
                    help="also save the open-loop record (t_s, x_m, i_applied_a, pulse) for later re-design")
     p.add_argument("--from-record", default=None, metavar="FILE.npz",
                    help="build the design from a saved record instead of running the experiment "
                         "(new beta / n / zeta / wn without moving the stage)")
-    p.add_argument("--beta", type=float, default=110.0, help="NCT slope near the origin [1/s] (paper: 110)")
-    p.add_argument("--n", type=int, default=3, help="lambda = 1/(n beta) (paper: 3)")
-    p.add_argument("--zeta", type=float, default=0.565, help="PI design damping ratio (paper: 0.565)")
-    p.add_argument("--wn", type=float, default=45.74, help="PI design natural frequency [rad/s] (paper: 45.74)")
-    p.add_argument("--peak-speed", type=float, default=0.03, help="open-loop peak speed [m/s]")
-    p.add_argument("--current", type=float, default=2.0, help="open-loop pulse current [A]")
-    p.add_argument("--travel-limit", type=float, default=20e-3, help="refuse an experiment predicted beyond +- this [m]")
+    p.add_argument("--beta", type=positive_float, default=110.0, help="NCT slope near the origin [1/s] (paper: 110)")
+    p.add_argument("--n", type=int_at_least(1), default=3, help="lambda = 1/(n beta) (paper: 3)")
+    p.add_argument("--zeta", type=positive_float, default=0.565, help="PI design damping ratio (paper: 0.565)")
+    p.add_argument("--wn", type=positive_float, default=45.74, help="PI design natural frequency [rad/s] (paper: 45.74)")
+    p.add_argument("--peak-speed", type=positive_float, default=0.03, help="open-loop peak speed [m/s]")
+    p.add_argument("--current", type=positive_float, default=2.0, help="open-loop pulse current [A]")
+    p.add_argument("--travel-limit", type=positive_float, default=20e-3, help="refuse an experiment predicted beyond +- this [m]")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--period", type=float, default=400e-6, help="sim path only; with --config: [loop] period_s")
-    p.add_argument("--delay-periods", type=int, default=None,
+    p.add_argument("--period", type=positive_float, default=400e-6, help="sim path only; with --config: [loop] period_s")
+    p.add_argument("--delay-periods", type=int_at_least(0), default=None,
                    help="read->apply delay of the current in the record, in periods (eq. 3); default: the [stage] "
                         "delay_periods on sim, 1 on hw")
-    p.add_argument("--max-overrun-fraction", type=float, default=0.03,
+    p.add_argument("--max-overrun-fraction", type=fraction, default=0.03,
                    help="with --config: refuse to build a design if more than this share of ticks overran")
 
 
@@ -146,6 +150,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"nctf design: {exc}", file=sys.stderr)
         return 1
     header = session.describe(design, info, plan)
+    if args.figure is None:               # beside the design it belongs to, never over the committed one's
+        out = Path(args.out)
+        args.figure = DEFAULT_FIGURE if args.out == DEFAULT_OUT else str(out.with_name(out.stem + "-nct.png"))
     save_design(design, args.out, header=header, feedforward=info["feedforward"])
     if getattr(args, "record", None):
         session.save_record(args.record, plan, record, info["backend"])

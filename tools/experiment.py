@@ -21,6 +21,7 @@ from controller.study.experiments import CONTROLLERS, INPUTS, PAPER_CONTROLLERS
 from controller.study.plan import ExperimentConfig, all_specs, gather, run_all
 from hal.errors import ConfigError
 from hal import config as cfg
+from tools.argtypes import int_at_least
 from sim_backend.params import CONDITIONS, StageParams
 
 DEFAULT_DESIGN = "config/design/sim-default.toml"
@@ -40,12 +41,13 @@ def _progress(done: int, total: int, t0: float) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--design", default=DEFAULT_DESIGN, help=f"NCTF design file (default {DEFAULT_DESIGN})")
+    p.add_argument("--design", default=None, help=f"NCTF design file (default {DEFAULT_DESIGN}; "
+                                                  f"without it: the analytic paper design)")
     p.add_argument("--stage", default=None, help="TOML with a [stage] table (default: the built-in emulated stage)")
     p.add_argument("--config", default=None, help="TOML with an [experiment] table (ExperimentConfig keys)")
     p.add_argument("--controllers-config", default="config/controllers.toml", help="PDDO parameters")
-    p.add_argument("--reps", type=int, default=None, help="override the repetitions (default 5)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--reps", type=int_at_least(1), default=None, help="override the repetitions (default 5)")
+    p.add_argument("--jobs", type=int_at_least(1), default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--no-report", action="store_true", help="skip report.md and figures")
 
 
@@ -62,13 +64,17 @@ def run(args: argparse.Namespace) -> int:
     stage = dataclasses.replace(stage, sensor_noise_m=ec.sensor_noise_m)
     ffd = None
     from config import resolve as resolve_config
-    args.design = str(resolve_config(args.design, missing_ok=True))
+    args.design_given = args.design is not None      # a path typed by hand is never replaced
+    args.design = str(resolve_config(args.design or DEFAULT_DESIGN, missing_ok=True))
     args.controllers_config = str(resolve_config(args.controllers_config, missing_ok=True))
     if Path(args.design).exists():
         design = load_design(args.design)
         design_src = args.design
         from controller.laws.feedforward import load_feedforward
         ffd = load_feedforward(args.design)
+    elif args.design_given:
+        print(f"nctf experiment: --design {args.design}: no such file", file=sys.stderr)
+        return 2
     else:
         print(f"nctf experiment: {args.design} not found; using the analytic paper design", file=sys.stderr)
         design, design_src = paper_design(), "paper_design()"
