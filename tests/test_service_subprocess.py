@@ -370,7 +370,16 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
                 out[int(task.name)] = cpu_set(allowed)
             return out
 
-        core, front = threads(core_pid), threads(front_pid)
+        # zmq's threads apply their CPU set themselves when they first run (libzmq's
+        # thread routine): on a busy machine give them a moment (seen once in a full run:
+        # both on the loop's CPU right after start-up, settled when the test ran alone)
+        end = time.monotonic() + 10.0
+        while True:
+            core, front = threads(core_pid), threads(front_pid)
+            settled = all(core_cpu not in allowed for tid, allowed in core.items() if tid != core_pid)
+            if settled or time.monotonic() > end:
+                break
+            time.sleep(0.1)
         assert core.pop(core_pid) == {core_cpu}, core        # the loop: the core's main thread
         assert core, "the core has its zmq I/O threads"
         assert all(core_cpu not in allowed for allowed in core.values()), core
