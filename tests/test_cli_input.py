@@ -73,3 +73,18 @@ def test_a_negative_target_in_scientific_notation_is_a_value():
     r = nctf("client", "--command-endpoint", "tcp://127.0.0.1:1", "--timeout", "0.5", "step", "-1e-3")
     assert "the following arguments are required" not in r.stderr, r.stderr
     assert r.returncode == 3 and "no reply from tcp://127.0.0.1:1" in r.stderr, r.stderr
+
+
+def test_plot_says_what_a_file_is_not(tmp_path):
+    import numpy as np
+    rec = tmp_path / "open-loop.npz"
+    np.savez(rec, t_s=np.zeros(3), x_m=np.zeros(3), i_applied_a=np.zeros(3))
+    text = tmp_path / "notes.npz"
+    text.write_text("not numpy at all\n")
+    r = nctf("plot", str(rec))
+    assert r.returncode == 2 and "not a telemetry record: no t, xr, x, e, i" in r.stderr and "design" in r.stderr
+    r = nctf("plot", str(text))
+    assert r.returncode == 2 and "not an .npz file" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = nctf("plot", str(tmp_path / "missing.npz"))
+    assert r.returncode == 2 and "missing.npz" in r.stderr and "Traceback" not in r.stderr
+    assert not list(tmp_path.glob("*.png"))

@@ -21,7 +21,17 @@ def plot(path: str | Path, out: str | Path | None = None, title: str | None = No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    d = np.load(path)
+    try:
+        d = np.load(path)
+    except ValueError:
+        raise ValueError("not an .npz file (nctf record and nctf demo write them)") from None
+    files = getattr(d, "files", None)
+    if files is None:
+        raise ValueError("a single .npy array, not a telemetry record (nctf record, nctf demo)")
+    missing = [k for k in ("t", "xr", "x", "e", "i") if k not in files]
+    if missing:
+        hint = " (an open-loop record of nctf design --record: its figure is nctf design's)" if "x_m" in files else ""
+        raise ValueError(f"not a telemetry record: no {', '.join(missing)} (it has {', '.join(sorted(files))}){hint}")
     t = d["t"] - d["t"][0]
     out = Path(out) if out else Path(path).with_suffix(".png")
     fig, ax = plt.subplots(3, 1, sharex=True, figsize=(8, 8))
@@ -52,6 +62,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         print(plot(args.file, args.out, args.title))
     except (OSError, ValueError, KeyError) as exc:     # missing, not an .npz, not a record
-        print(f"nctf plot: {args.file}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"nctf plot: {args.file}: {exc}", file=sys.stderr)
         return 2
     return 0
