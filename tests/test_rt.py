@@ -101,14 +101,15 @@ def test_cpu_latency_request_is_written_as_int32_and_held_until_released(tmp_pat
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
     for k, (name, lat) in enumerate([("POLL", 0), ("C1", 2), ("C6", 133)]):
-        d = tmp_path / "cpu1" / "cpuidle" / f"state{k}"
+        d = tmp_path / "cpu0" / "cpuidle" / f"state{k}"
         d.mkdir(parents=True)
         (d / "name").write_text(name + "\n")
         (d / "latency").write_text(f"{lat}\n")
     monkeypatch.setattr(S, "CPU_DMA_LATENCY", str(dev))
     monkeypatch.setattr(S, "CPUIDLE_GLOB", str(tmp_path / "cpu{cpu}" / "cpuidle" / "state*"))
     try:
-        rep = {r["step"]: r for r in S.setup_realtime(0, 1, False, False, cpu_latency_us=10)}
+        # cpu = -1: pinning this (pytest's) thread would pin every later test's subprocesses
+        rep = {r["step"]: r for r in S.setup_realtime(0, -1, False, False, cpu_latency_us=10)}
         r = rep["cpu_latency"]
         assert r["applied"], r
         assert struct.unpack("=i", dev.read_bytes()) == (10,)

@@ -345,6 +345,7 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
     started at import): on a kernel that does not preempt inside system calls, their
     copies would delay the loop's wake-up (docs/service.md)."""
     cpus = sorted(os.sched_getaffinity(0))
+    assert len(cpus) >= 2, f"this test process was pinned to {cpus} by an earlier test"
     core_cpu, front_cpu = cpus[-1], cpus[0]
     cfg = sim_config(tmp_path)
     text = re.sub(r"^cpu = -?\d+", f"cpu = {core_cpu}\nfrontend_cpu = {front_cpu}", cfg.read_text(), count=1,
@@ -371,8 +372,7 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
             return out
 
         # zmq's threads apply their CPU set themselves when they first run (libzmq's
-        # thread routine): on a busy machine give them a moment (seen once in a full run:
-        # both on the loop's CPU right after start-up, settled when the test ran alone)
+        # thread routine): on a busy machine give them a moment
         end = time.monotonic() + 10.0
         while True:
             core, front = threads(core_pid), threads(front_pid)
