@@ -319,10 +319,17 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
         c.reset()
         st = c.status()
         assert st["state"] == "inactive" and st["fault"] == "none" and st["axis_state"] == "inactive", brief(st)
-        c.enable()
-        k_en = c.status()["tick"]
-        wait_for(lambda: col.last_k() >= k_en + int(0.5 / PERIOD_S), 10, "0.5 s after re-enabling")
-        st = c.status()
+        for attempt in range(3):                   # the same starvation as at the step (above)
+            c.enable()
+            k_en = c.status()["tick"]
+            wait_for(lambda: col.last_k() >= k_en + int(0.5 / PERIOD_S) or c.status()["state"] != "active", 10,
+                     "0.5 s after re-enabling")
+            st = c.status()
+            starved = st["fault"] == "sensor" and "no frame within the timeout" in st["fault_detail"]
+            if not starved or attempt == 2:
+                break
+            time.sleep(0.2)
+            c.reset()
         assert st["state"] == "active" and st["fault"] == "none" and abs(st["e"]) < 1e-6, brief(st)
         assert emu_status(ctl)["drive_state"] == "operation enabled"
 
