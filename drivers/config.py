@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from hal.config import from_mapping, rng
+from hal.config import from_mapping, path_in_file, rng
 
 
 @dataclass(frozen=True)
@@ -90,8 +90,7 @@ def with_resolved_paths(section: dict[str, Any], base_dir: str | Path) -> dict[s
     eds = amp.get("eds") if isinstance(amp, dict) else None
     if not isinstance(eds, str) or not eds:
         return section
-    path = Path(eds).expanduser()
-    return {**section, "amplifier": {**amp, "eds": str(path if path.is_absolute() else Path(base_dir) / path)}}
+    return {**section, "amplifier": {**amp, "eds": path_in_file(eds, base_dir)}}
 
 
 def hw_config(section: dict[str, Any], where: str = "[hw]") -> HwConfig:

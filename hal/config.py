@@ -105,6 +105,22 @@ def _check_value(tp: Any, value: Any, where: str, key: str, meta: dict[str, Any]
     return value
 
 
+def path_in_file(path: str, base_dir: str | Path) -> str:
+    """A path written in a config file: absolute as it is (after ~), else relative to
+    `base_dir`, the directory of that file, never to the working directory."""
+    p = Path(path).expanduser()
+    return str(p if p.is_absolute() else Path(base_dir) / p)
+
+
+def _refuse_unknown(fields: dict[str, Any], keys: Any, where: str, prefix: str) -> None:
+    unknown = sorted(set(keys) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key '{prefix}{unknown[0]}'" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
+            + f"; known keys: {', '.join(sorted(fields))}"
+        )
+
+
 def with_overrides(obj: T, overrides: dict[str, Any], where: str = "command line", prefix: str = "") -> T:
     """`obj` (a config dataclass) with some keys replaced, through the same checks as
     a file's (dataclasses.replace would skip the ranges and types)."""
@@ -112,9 +128,7 @@ def with_overrides(obj: T, overrides: dict[str, Any], where: str = "command line
         return obj
     cls = type(obj)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(overrides) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key '{prefix}{unknown[0]}'; known keys: {', '.join(sorted(fields))}")
+    _refuse_unknown(fields, overrides, where, prefix)
     hints = typing.get_type_hints(cls)
     # only the new values are checked (the others were, when obj was made: re-checking
     # them from asdict() would see its tuples where a file has lists)
@@ -128,13 +142,7 @@ def from_mapping(cls: type[T], data: dict[str, Any], where: str = "<config>", pr
         raise ConfigError(f"{where}: {prefix or 'section'} must be a table")
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     hints = typing.get_type_hints(cls)
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(
-            f"{where}: unknown key '{prefix}{unknown[0]}'" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
-            + f"; known keys: {known}"
-        )
+    _refuse_unknown(fields, data, where, prefix)
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         if name in data:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from config import bundled, resolve as resolve_config
-from hal.config import from_mapping, read_toml, rng
+from hal.config import from_mapping, path_in_file, read_toml, rng
 from hal.errors import ConfigError, NctfError
 from sim_backend.canopen_drive import CanopenDrive
 from sim_backend.devices import Faults, InterferometerBoard
@@ -72,9 +72,8 @@ def load_emulator_config(path: str | Path) -> EmulatorFile:
     path = resolve_config(path, missing_ok=True)
     out = from_mapping(EmulatorFile, read_toml(path), str(path))
     if out.emulator.eds:            # relative to the config file, as every path in one
-        eds = Path(out.emulator.eds).expanduser()
         out = dataclasses.replace(out, emulator=dataclasses.replace(
-            out.emulator, eds=str(eds if eds.is_absolute() else path.parent / eds)))
+            out.emulator, eds=path_in_file(out.emulator.eds, path.parent)))
     return out
 
 

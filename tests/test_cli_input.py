@@ -19,6 +19,11 @@ def nctf(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+def with_out(args: list[str], tmp_path: Path) -> list[str]:
+    """The case's "OUT" placeholder as a directory under tmp_path (which must stay unmade)."""
+    return [str(tmp_path / "o") if a == "OUT" else a for a in args]
+
+
 @pytest.mark.parametrize("args, words", [
     (["design", "--zeta", "-1"], "argument --zeta: -1: must be a finite number > 0"),
     (["design", "--wn", "0"], "argument --wn: 0: must be a finite number > 0"),
@@ -35,7 +40,7 @@ def nctf(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     (["experiment", "--out", "OUT", "--jobs", "-1"], "argument --jobs: -1: must be at least 1"),
 ])
 def test_a_bad_number_is_refused_naming_the_flag(tmp_path, args, words):
-    args = [str(tmp_path / "o") if a == "OUT" else a for a in args]
+    args = with_out(args, tmp_path)
     out = tmp_path / "d.toml"
     r = nctf(*args, *(["--out", str(out)] if args[0] == "design" else []))
     assert r.returncode == 2 and words in r.stderr, r.stderr
@@ -49,8 +54,7 @@ def test_a_bad_number_is_refused_naming_the_flag(tmp_path, args, words):
     (["experiment", "--out", "OUT", "--stage", "/nonexistent.toml"], "/nonexistent.toml: no such config file"),
 ])
 def test_a_missing_file_is_one_line_and_never_replaced_by_another(tmp_path, args, words):
-    args = [str(tmp_path / "o") if a == "OUT" else a for a in args]
-    r = nctf(*args)
+    r = nctf(*with_out(args, tmp_path))
     assert r.returncode == 2 and words in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and "using the analytic paper design" not in r.stderr
 

@@ -121,27 +121,27 @@ def request_id(obj: Any) -> Any:
 PEEK_ID_MAX_BYTES = 4096
 
 
-def peek_id(raw: bytes) -> Any:
-    """The id of a small request, for a refusal sent before validation; None if the
-    request is large or no map with a valid id (never raises)."""
+def _peek(raw: bytes) -> Any:
+    """A small request decoded before validation (None if large or not msgpack; never raises)."""
     if len(raw) > PEEK_ID_MAX_BYTES:
         return None
     try:
-        return request_id(msgpack.unpackb(raw, raw=False, strict_map_key=False))
+        return msgpack.unpackb(raw, raw=False, strict_map_key=False)
     except Exception:  # noqa: BLE001 - any bytes at all
         return None
+
+
+def peek_id(raw: bytes) -> Any:
+    """The id of a small request, for a refusal sent before validation; None if the
+    request is large or no map with a valid id (never raises)."""
+    return request_id(_peek(raw))
 
 
 def is_estop(raw: bytes) -> bool:
     """A small request whose cmd is "estop" (never raises): the front-end lets it past
     every load limit (clients, rate, queue), which exist to protect the service, not to
     keep a stop out."""
-    if len(raw) > PEEK_ID_MAX_BYTES:
-        return False
-    try:
-        obj = msgpack.unpackb(raw, raw=False, strict_map_key=False)
-    except Exception:  # noqa: BLE001 - any bytes at all
-        return False
+    obj = _peek(raw)
     return isinstance(obj, dict) and obj.get("cmd") == "estop"
 
 
