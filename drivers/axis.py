@@ -176,6 +176,7 @@ class HwAxis(Axis):
         else:
             self._wait_select(ifm, amp)
         icode = ifm.finish()
+        self.stale = ifm.stale
         if acode == FAULT_NONE:
             acode = amp.finish()
         if icode != FAULT_NONE:

@@ -82,6 +82,7 @@ class Interferometer:
         self.done = True
         self.deadline = 0.0
         self.position_m = 0.0
+        self.stale = False       # the last finish() tolerated a bad frame: position_m is the last good one
         self.count = 0
         self.status = 0
         self.detail = ""
@@ -280,6 +281,7 @@ class Interferometer:
         or a closed port (finish() then reports it)."""
         fd = self._fd
         self.done = False
+        self.stale = False
         self._err = _NO_ERR
         self._code = -1
         if fd < 0:
@@ -392,4 +394,5 @@ class Interferometer:
         self.detail = _BAD_DETAIL[err]
         if self._consecutive_bad > self._tolerance:
             return FAULT_SENSOR
+        self.stale = True                  # tolerated: position_m is the last good one
         return FAULT_NONE

@@ -95,6 +95,12 @@ class Axis(ABC):
     lost_code = FAULT_NONE
     lost_detail = ""
 
+    #: True after a read() that returned the last good position in place of a
+    #: measurement (a bad frame within the driver's tolerance, no fault): the loop holds
+    #: the feedback current and does not step the law on it (docs/service.md, "A
+    #: tolerated bad frame"). Set by every read(); tick-safe.
+    stale = False
+
     def note_lost(self, code: int, detail: str) -> None:
         """A device's transport is gone (tick-safe)."""
         if self.lost_code == FAULT_NONE:

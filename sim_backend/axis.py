@@ -36,6 +36,7 @@ class SimAxis(Axis):
         self._last_good_m = self.stage.measure()
         self._inj_code = FAULT_NONE
         self._inj_detail = ""
+        self._drop = 0               # reads still to answer with the last good position
 
     # -- fault injection (not tick-safe; tests and the service) ---------------------------
     def inject_fault(self, code: int, detail: str) -> None:
@@ -43,6 +44,11 @@ class SimAxis(Axis):
         keep doing so until clear_injected_fault()."""
         self._inj_detail = detail
         self._inj_code = code
+
+    def drop_frames(self, n: int) -> None:
+        """Make the next `n` reads return the last good position with `stale` set, as
+        the hw driver does for bad frames within its tolerance (the stage moves on)."""
+        self._drop = int(n)
 
     def clear_injected_fault(self) -> None:
         """Remove the injected cause; reset() then succeeds."""
@@ -64,6 +70,11 @@ class SimAxis(Axis):
         if self._inj_code != FAULT_NONE:
             self.set_fault(self._inj_code, self._inj_detail)
             return self._last_good_m
+        if self._drop > 0:
+            self._drop -= 1
+            self.stale = True
+            return self._last_good_m
+        self.stale = False
         x = stage.measure()
         self._last_good_m = x
         return x

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.loop.recorder import FLAG_FAULT
+from controller.loop.recorder import FLAG_FAULT, FLAG_STALE
 from controller.rt.clock import VirtualClock
 from hal.interfaces import ACTIVE
 
@@ -94,6 +94,95 @@ def test_after_an_overrun_the_law_is_advanced_over_the_real_elapsed_time():
     # and the integral is the uninterrupted run's, not short by 10 periods of Ki T u_p
     int_ref = float(ref["integral"][ref["k"] == kj][0])
     assert abs(float(fix["integral"][j]) - int_ref) < 0.02 * max(abs(int_ref), 1e-3)
+
+
+# -- a tolerated bad frame is not a measurement ------------------------------------------------------------
+def run_move_with_stale_frames(burst: int, at_s: float, flagged: bool = True, ff: bool = True,
+                               catch_up: bool = True) -> tuple[dict, np.ndarray]:
+    """A 2 mm move (10 mm/s, 0.5 m/s^2); from `at_s` on the axis answers `burst` reads
+    with the last good position, as the hw driver does within bad_frame_tolerance.
+    flagged=False hides the stale flag (the loop before 2026-12-18: the law ran on the
+    frozen position). Returns the trace and the true error xr - (the stage's position)."""
+    h = Harness(loop={"feedforward": ff})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    ok(h.cmd("move", target=2e-3, v_max=10e-3, a_max=0.5))
+    ax, loop = h.svc.axis, h.svc.loop
+    if not catch_up:
+        loop.law.catch_up = lambda *a: None
+    if not flagged:
+        read = ax.read
+
+        def r():
+            x = read()
+            ax.stale = False
+            return x
+        ax.read = r
+    true_e = np.empty(int(0.5 / T))
+    for n in range(true_e.size):
+        if n == int(at_s / T):
+            ax.drop_frames(burst)
+        h.ticks(1)
+        true_e[n] = loop.xr_m - ax.stage.position_m
+    return h.trace(), true_e
+
+
+@pytest.mark.parametrize("at_s", [0.02, 0.2])        # end of acceleration, start of deceleration
+def test_a_tolerated_bad_frame_holds_the_feedback_current_and_the_law_catches_up(at_s):
+    tr_clean, e_clean = run_move_with_stale_frames(0, at_s)
+    tr, e_held = run_move_with_stale_frames(25, at_s)
+    _, e_frozen = run_move_with_stale_frames(25, at_s, flagged=False)
+    stale = np.flatnonzero(tr["flags"] & FLAG_STALE)
+    assert stale.size == 25 and np.all(np.diff(stale) == 1)         # every stale tick is flagged
+    run = slice(stale[0] - 1, stale[-1] + 1)                         # the last good tick and the gap
+    assert np.all(tr["x"][run] == tr["x"][stale[0] - 1])             # the frozen position is recorded as such
+    fb = tr["i"][run] - tr["i_ff"][run]
+    assert np.all(np.abs(fb - fb[0]) < 1e-12)                        # the feedback part is held ...
+    same_k = np.isin(tr_clean["k"], tr["k"][run])                    # ... the feedforward follows xr
+    assert np.array_equal(tr["i_ff"][run], tr_clean["i_ff"][same_k])   # as without the burst
+    # the stage: within 1 um of the clean run's largest error; the law on the frozen
+    # position drove it tens of um away (the reference ran away from what it saw)
+    clean = np.max(np.abs(e_clean))
+    assert np.max(np.abs(e_held)) < clean + 1e-6, (np.max(np.abs(e_held)), clean)
+    assert np.max(np.abs(e_frozen)) > clean + 20e-6, (np.max(np.abs(e_frozen)), clean)
+    # and settled where it should, to 10 nm, with no fault
+    assert abs(e_held[-1]) < 10e-9 and not np.any(tr["flags"] & FLAG_FAULT)
+
+
+def test_after_a_stale_burst_the_law_is_caught_up_without_a_derivative_kick():
+    """The first good frame after 25 stale ones: with the catch-up the law sees one
+    period of change and its integral covers the gap, so the current is near the
+    uninterrupted run's (it differs by what the held current did to the stage: 0.20
+    against 0.18 A here); without it the derivative of 26 periods of error change over
+    one period kicks it (0.90 A)."""
+    clean, _ = run_move_with_stale_frames(0, 0.1, ff=False)
+    fix, _ = run_move_with_stale_frames(25, 0.1, ff=False)
+    raw, _ = run_move_with_stale_frames(25, 0.1, ff=False, catch_up=False)
+    j = int(np.flatnonzero(fix["flags"] & FLAG_STALE)[-1]) + 1      # first good tick after the gap
+    kj = int(fix["k"][j])
+    i_ref = float(clean["i"][clean["k"] == kj][0])
+    err_fix = abs(float(fix["i"][j]) - i_ref)
+    err_raw = abs(float(raw["i"][raw["k"] == kj][0]) - i_ref)
+    assert err_raw > 5 * err_fix, (err_fix, err_raw, i_ref)
+    assert err_fix < 0.25 * abs(i_ref), (err_fix, i_ref)
+    int_ref = float(clean["integral"][clean["k"] == kj][0])
+    int_before = float(fix["integral"][j - 1])                       # held through the gap
+    assert abs(float(fix["integral"][j]) - int_ref) < 0.2 * abs(int_before - int_ref)
+
+
+def test_holding_still_through_the_largest_tolerated_burst_keeps_the_position():
+    h = Harness()
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(500)
+    stage = h.svc.axis.stage
+    x0, i0 = stage.position_m, h.svc.loop.current_a
+    h.svc.axis.drop_frames(100)                      # 40 ms, the largest bad_frame_tolerance
+    h.ticks(100)
+    assert np.all(h.trace()["flags"][-100:] & FLAG_STALE)
+    assert h.svc.loop.current_a == pytest.approx(i0, abs=1e-12)     # held, not re-computed on a frozen x
+    h.ticks(200)
+    assert abs(stage.position_m - x0) < 5e-9 and h.svc.state == "active"
 
 
 # -- faults, not crashes --------------------------------------------------------------------------------

@@ -238,12 +238,13 @@ def test_tolerance_of_one_bad_frame_but_not_two_in_a_row(board_factory):
     board = board_factory([("good", 1), ("badcrc", 2), ("good", 3), ("badcrc", 4), ("silence",)])
     ifm = open_driver(board, bad_frame_tolerance=1)
     try:
-        assert ifm.sample() == FAULT_NONE
+        assert ifm.sample() == FAULT_NONE and not ifm.stale
         assert ifm.sample() == FAULT_NONE          # tolerated ...
         assert ifm.position_m == pytest.approx(1 * M_PER_COUNT)   # ... with the last good position
-        assert ifm.sample() == FAULT_NONE
+        assert ifm.stale                           # ... marked as not a measurement
+        assert ifm.sample() == FAULT_NONE and not ifm.stale
         assert ifm.position_m == pytest.approx(3 * M_PER_COUNT)
-        assert ifm.sample() == FAULT_NONE          # one bad again: tolerated
+        assert ifm.sample() == FAULT_NONE and ifm.stale   # one bad again: tolerated
         assert ifm.sample() == FAULT_SENSOR        # second in a row: fault
         assert ifm.bad_frames == 3
     finally:

@@ -37,7 +37,8 @@ def build(law_name: str):
 
 def tick_allocations(loop, k0: int, n: int) -> tuple[int, int, int]:
     """Run ticks k0..k0+n-1 with the collector off: (bytes kept, transient peak bytes,
-    allocated blocks kept), from tracemalloc and sys.getallocatedblocks."""
+    allocated blocks kept), from tracemalloc and sys.getallocatedblocks. Every 1000th
+    tick starts a burst of 25 stale frames (the hold and the catch-up after it)."""
     gc.collect()
     gc.disable()
     try:
@@ -45,6 +46,8 @@ def tick_allocations(loop, k0: int, n: int) -> tuple[int, int, int]:
         tracemalloc.start()
         base, _ = tracemalloc.get_traced_memory()
         for k in range(k0, k0 + n):
+            if k % 1000 == 500:
+                loop.axis.drop_frames(25)
             loop.tick(k)
         current, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
@@ -58,6 +61,8 @@ def test_tick_allocates_nothing_that_stays():
     for name in ("ar-cm", "pddo-b"):
         loop = build(name)
         for k in range(3000):          # warm up: every code path taken, ring wrapped
+            if k == 1500:
+                loop.axis.drop_frames(25)
             loop.tick(k)
         kept, transient, blocks = tick_allocations(loop, 3000, 10000)
         assert kept < 1024, f"{name}: {kept} B kept after 10000 ticks"

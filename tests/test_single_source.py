@@ -10,7 +10,7 @@ from pathlib import Path
 
 from controller.laws.base import LAW_NAMES
 from controller.laws import registry
-from controller.loop.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN
+from controller.loop.recorder import CHANNELS, FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_OVERRUN, FLAG_STALE
 from controller.service.core import Service
 from controller.service import protocol
 from controller.study import analysis
@@ -51,8 +51,8 @@ def test_telemetry_channels_one_list() -> None:
         documented += [(n, dtype) for n in re.findall(r"`([a-z_0-9]+)`", names)]
     assert documented == [(n, dt) for n, (dt, _) in CHANNELS.items()]
     flags_row = next(ln for ln in rows if ln.startswith("| `flags` |"))
-    assert (FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN, FLAG_CODE_SHIFT) == (1 << 0, 1 << 1, 1 << 2, 8)
-    for text in ("bit 0 active", "bit 1 fault", "bit 2 overrun", "bits 8-15 fault code"):
+    assert (FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN, FLAG_STALE, FLAG_CODE_SHIFT) == (1 << 0, 1 << 1, 1 << 2, 1 << 3, 8)
+    for text in ("bit 0 active", "bit 1 fault", "bit 2 overrun", "bit 3 stale", "bits 8-15 fault code"):
         assert text in flags_row and text in CHANNELS["flags"][1]
 
 

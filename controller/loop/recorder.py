@@ -24,13 +24,14 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "i_ff": ("<f8", "A, feedforward current inside i (controller.laws.feedforward; 0 when off)"),
     "late": ("<f8", "s, wake-up lateness"),
     "compute": ("<f8", "s, compute time of the tick"),
-    "flags": ("<u4", "bit 0 active, bit 1 fault, bit 2 overrun skipped before, bits 8-15 fault code"),
+    "flags": ("<u4", "bit 0 active, bit 1 fault, bit 2 overrun skipped before, bit 3 stale position, bits 8-15 fault code"),
 }
 
 #: bits of the `flags` channel
 FLAG_ACTIVE = 1
 FLAG_FAULT = 2
 FLAG_OVERRUN = 4          # periods were skipped just before this tick
+FLAG_STALE = 8            # x is the last good position (a bad frame within the driver's tolerance)
 FLAG_CODE_SHIFT = 8       # bits 8-15: the fault code (hal.errors)
 FLAG_CODE_MASK = 0xFF << FLAG_CODE_SHIFT
 

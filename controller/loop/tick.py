@@ -18,7 +18,7 @@ from hal.interfaces import ACTIVE, Axis
 
 from controller.laws.base import Law
 from controller.laws.feedforward import Feedforward
-from controller.loop.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, Recorder
+from controller.loop.recorder import FLAG_ACTIVE, FLAG_CODE_SHIFT, FLAG_FAULT, FLAG_STALE, Recorder
 from controller.loop.supervisor import Supervisor
 from controller.loop.trajectory import Reference
 
@@ -38,6 +38,11 @@ class ControlLoop:
         self.k = -1          # last tick index run
         self.read_ns = 0     # how long the last tick's axis.read() took (the device exchange) [ns]
         self.now_ns = _monotonic_ns   # the clock read_ns is measured on (the service sets its own)
+        self._unseen = 0         # periods since the law's last step, beyond one (bad frames, overruns)
+        self._xr_seen_m = 0.0    # reference and position of the law's last step
+        self._x_seen_m = 0.0
+        self._feedback_a = 0.0   # its output without the feedforward (held while stale)
+        self._jump_since_m = 0.0 # reference jumps since then (already given to the law)
         self.error: BaseException | None = None   # the exception an internal fault came from
         #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
         self._skip = getattr(axis, "skip", None)
@@ -95,6 +100,14 @@ class ControlLoop:
         ff = self.feedforward
         return ff is not None and ff.enabled
 
+    def _seen(self, xr_m: float, x_m: float, feedback_a: float) -> None:
+        """The law stepped on (xr, x) (or is not running): the start of any later gap."""
+        self._unseen = 0
+        self._xr_seen_m = xr_m
+        self._x_seen_m = x_m
+        self._feedback_a = feedback_a
+        self._jump_since_m = 0.0
+
     # -- the tick -------------------------------------------------------------------
     def tick(self, k: int, late_s: float = 0.0, compute_s: float = 0.0, skipped: int = 0) -> float:
         """Run tick k (deadline t = k T), `skipped` periods after the previous tick ran
@@ -123,7 +136,6 @@ class ControlLoop:
             if not -_X_MAX_M < x < _X_MAX_M:     # NaN, inf, or absurd: not a position (also False for NaN)
                 sup.trip(FAULT_SENSOR, _D_NONFINITE)
                 x = self.x_m
-            xr_prev = self.xr_m
             xr = ref.next(t_s)
             ff = self.feedforward
             if ff is not None and ff.enabled:
@@ -132,9 +144,23 @@ class ControlLoop:
             if axis.state == ACTIVE and axis.fault_code == FAULT_NONE and sup.fault_code == FAULT_NONE:
                 if ref.jump_m != 0.0:
                     law.reference_jump(ref.jump_m)   # a step input is not differentiated
-                if skipped > 0:                      # advance the law over the periods that were missed
-                    law.catch_up(xr_prev, xr - ref.jump_m, self.x_m, x, skipped, self.current_a)
-                i = law.step(xr, x)
+                if axis.stale:
+                    # a tolerated bad frame: x is the last good position, not a measurement.
+                    # Hold the law's feedback current, let the feedforward follow the
+                    # reference (it needs no measurement), step the law on the next good
+                    # frame over the whole gap (docs/service.md, "A tolerated bad frame")
+                    self._unseen += 1 + skipped
+                    self._jump_since_m += ref.jump_m
+                    i = self._feedback_a + law.ff_a
+                else:
+                    missed = skipped + self._unseen
+                    if missed > 0:                   # advance the law over the periods it did not see
+                        law.catch_up(self._xr_seen_m, xr - ref.jump_m - self._jump_since_m, self._x_seen_m, x,
+                                     missed, self.current_a)
+                    i = law.step(xr, x)
+                    self._seen(xr, x, i - law.ff_a)
+            else:
+                self._seen(xr, x, 0.0)
             i = sup.check(xr, x, i)
             try:
                 axis.write(i)
@@ -153,6 +179,8 @@ class ControlLoop:
             except Exception:  # noqa: BLE001 - the axis itself fails to disable: nothing more to try here
                 pass
         flags = FLAG_ACTIVE if axis.state == ACTIVE else 0
+        if axis.stale:
+            flags |= FLAG_STALE
         code = sup.fault_code
         if code != FAULT_NONE:
             flags |= FLAG_FAULT | (code << FLAG_CODE_SHIFT)
