@@ -65,6 +65,7 @@ class HwAxis(Axis):
             if cfg.interferometer.zero_on_configure:
                 ifm.zero()
             ifm.check_status()
+            ifm.check_timing()
             amp.open()
             amp.configure(self.period_s)
         except BaseException:
@@ -139,6 +140,7 @@ class HwAxis(Axis):
         try:
             ifm.resync()
             ifm.check_status()
+            ifm.check_timing()
         except HalError as exc:
             self.fault_detail = str(exc)
             return False

@@ -212,6 +212,29 @@ class Interferometer:
                            device=self.device)
         self.position_m = count * self.m_per_count
 
+    def check_timing(self) -> None:
+        """Sample as the loop does (one trigger, frame_timeout_s) until one good frame,
+        at most bad_frame_tolerance + 1 times (3 at least): a board that answers the
+        start-up requests (startup_timeout_s) but not within the loop's timeout is
+        refused here, at configure or reset, and not faulted on the first tick. Call it
+        right after check_status(): its status frame gives the sequence number the first
+        trigger's answer must carry, so an answer to an earlier trigger is not taken for
+        it (after a resync() the first frame of any number is accepted)."""
+        tries = max(self._tolerance + 1, 3)
+        for _ in range(tries):
+            code = self.sample()
+            if code == FAULT_NONE and not self.stale:
+                self.resync()
+                return
+            if code == FAULT_BEAM:
+                break
+        detail = self.detail
+        self.resync()
+        raise HalError(
+            f"answers its start-up requests, but no good position frame within frame_timeout_s = "
+            f"{self._timeout_s * 1e6:.0f} us in {tries} triggers ({detail}); the loop would fault on its "
+            f"first tick: check the baud rate and the board's answer delay", code="sensor", device=self.device)
+
     def _require_open(self) -> None:
         if self._ser is None:
             raise HalError("port not open", device=self.device)

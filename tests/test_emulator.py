@@ -203,6 +203,35 @@ def test_sensor_silence_is_a_sensor_fault_and_control_port_works(emu, axis):
         ctl.close()
 
 
+def test_a_board_slower_than_the_loops_frame_timeout_is_refused_at_reset_and_configure(emu):
+    """The start-up requests wait startup_timeout_s (2 s here), the loop frame_timeout_s
+    (50 ms here): a board that answers in 80 ms passes the first and faults every tick.
+    reset and configure sample as the loop does and refuse it, naming the timeout."""
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    ax.configure(PERIOD_S)
+    try:
+        ax.enable()
+        run_ticks(ax, 0.0, 3)
+        emu.command("beam_lost 1")
+        run_ticks(ax, 0.0, 3)
+        assert ax.state == FAULT and ax.fault_code == FAULT_BEAM
+        emu.command("beam_lost 0")
+        emu.command("sensor_delay_s 0.08")
+        assert ax.reset() is False and ax.state == FAULT
+        assert "frame_timeout_s = 50000 us" in ax.fault_detail and "interferometer" in ax.fault_detail
+        emu.command("clear")
+        assert ax.reset() is True and ax.state == INACTIVE, ax.fault_detail
+    finally:
+        ax.close()
+    emu.command("sensor_delay_s 0.08")
+    time.sleep(0.3)          # the answers to the closed axis's last triggers arrive (and are flushed at open)
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    with pytest.raises(HalError) as exc:
+        ax.configure(PERIOD_S)
+    ax.close()
+    assert "frame_timeout_s = 50000 us" in str(exc.value) and "first tick" in str(exc.value)
+
+
 def test_configure_fails_naming_the_device_when_the_drive_is_faulted(emu):
     emu.command("amp_fault 0x3210")
     ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
