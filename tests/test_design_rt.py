@@ -176,6 +176,54 @@ def test_a_record_with_many_skipped_ticks_gives_the_same_design():
         assert nct_at(design, e) == pytest.approx(nct_at(clean, e), rel=0.03), e
 
 
+def sim_with_stale_frames(starts: dict[int, int], flagged: bool = True) -> SimAxis:
+    """A configured sim axis whose read number k (a key of `starts`) begins a burst of
+    `starts[k]` stale reads (the last good position, as the hw driver within its
+    bad_frame_tolerance). flagged=False hides axis.stale (the runner before 2026-12-18)."""
+    ax = configured_sim()
+    read, count = ax.read, [0]
+
+    def r():
+        if count[0] in starts:
+            ax.drop_frames(starts[count[0]])
+        count[0] += 1
+        x = read()
+        if not flagged:
+            ax.stale = False
+        return x
+    ax.read = r
+    return ax
+
+
+def test_stale_positions_are_missing_samples_and_a_pulse_not_measured_refuses_the_design():
+    pl = plan()
+    lim = experiment_limits(Limits(), 20e-3)
+    clean_rec = run_open_loop(configured_sim(), pl, PERIOD_S, lim, clock=VirtualClock())
+    clean, _ = dp.design_from_record(clean_rec.t_s, clean_rec.x_m, clean_rec.applied_a)
+    # 12 stale reads in the coast: counted, interpolated (not held), K as the clean record's
+    rec = run_open_loop(sim_with_stale_frames({800: 12}), pl, PERIOD_S, lim, clock=VirtualClock())
+    assert rec.stale_samples == 12 and np.count_nonzero(~rec.measured) == 12
+    gap = slice(800, 812)
+    assert np.all(np.diff(rec.x_m[799:813]) > 0)                       # moving on through the gap, not held
+    assert np.max(np.abs(rec.x_m[gap] - clean_rec.x_m[gap])) < 1e-6
+    d, _ = dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a, measured=rec.measured)
+    assert d.gain_m_per_s2_per_a == pytest.approx(clean.gain_m_per_s2_per_a, rel=1e-3)
+    # the same 12 in the pulse (ticks 0-66; K rests on ticks 25-40): refused, naming it ...
+    rec = run_open_loop(sim_with_stale_frames({30: 12}), pl, PERIOD_S, lim, clock=VirtualClock())
+    with pytest.raises(DesignError, match="pulse was not measured throughout.*repeat the experiment"):
+        dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a, measured=rec.measured)
+    # ... and also when the held positions are not marked: repair_glitches bridges them
+    # (held, then a jump), and they count as filled in (before 2026-12-18: K 3-5 % off, silently)
+    rec = run_open_loop(sim_with_stale_frames({30: 12}, flagged=False), pl, PERIOD_S, lim, clock=VirtualClock())
+    assert rec.stale_samples == 0
+    with pytest.raises(DesignError, match="pulse was not measured throughout"):
+        dp.design_from_record(rec.t_s, rec.x_m, rec.applied_a)
+    # and a record with more than 5 % of its samples stale is refused by the runner
+    with pytest.raises(DesignError, match="samples .* were the interferometer's last good position"):
+        run_open_loop(sim_with_stale_frames({200 + 100 * j: 25 for j in range(6)}), pl, PERIOD_S, lim,
+                      clock=VirtualClock())
+
+
 def test_too_many_overruns_refuse_the_design():
     pl = plan()
     clock = VirtualClock()

@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         args.figure = DEFAULT_FIGURE if args.out == DEFAULT_OUT else str(out.with_name(out.stem + "-nct.png"))
     save_design(design, args.out, header=header, feedforward=info["feedforward"])
     if getattr(args, "record", None):
-        session.save_record(args.record, plan, record, info["backend"])
+        session.save_record(args.record, plan, record, info["backend"], info.get("measured"))
         print(f"wrote the open-loop record {args.record}")
     if args.figure:
         draw(design, info, args.figure)

@@ -10,7 +10,10 @@ I/O. The applied current of the record is the written command delayed by
 `delay_periods` (the z^-1 of eq. 3). Overruns follow the service's policy (skip missed
 periods, never burst); the samples of skipped ticks are filled by interpolation after
 the run, and a record with more than `max_overrun_fraction` of its ticks skipped is
-refused (its timing would be distorted).
+refused (its timing would be distorted). A tick whose position is not a measurement
+(`axis.stale`: a bad frame within the driver's tolerance, the last good position
+returned) is a missing sample too, interpolated the same way, and more than
+`max_stale_fraction` of them refuse the record.
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ class RtRecord:
     late_max_s: float            # largest lateness of a tick that ran
     start_m: float
     rt_report: list[dict[str, Any]] = field(default_factory=list)
+    stale_samples: int = 0       # ticks whose position was the last good one (axis.stale), interpolated
+    measured: np.ndarray | None = None   # False where x_m was filled in (skipped or stale)
 
     @property
     def overrun_fraction(self) -> float:
@@ -122,7 +127,7 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
                      clock: RtClock | VirtualClock | None = None, delay_periods: int = 1,
                      rt: Any = None, overrun_fault_count: int = 20, overrun_window_s: float = 1.0,
                      overrun_fault: bool = True, max_overrun_fraction: float = 0.03, start_m: float = 0.0,
-                     stop: StopRequest | None = None) -> RtRecord:
+                     stop: StopRequest | None = None, max_stale_fraction: float = 0.05) -> RtRecord:
     """Run the designed pulse on `axis` (configured, inactive) under `clock` (default
     RtClock) at `period_s`. `limits` are the supervisor's (see experiment_limits); `rt`
     is a controller.deploy_config.RtSection for the best-effort real-time set-up (None:
@@ -144,7 +149,7 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
     read, write = axis.read, axis.write
     skip = getattr(axis, "skip", None)         # the sim backend's SimAxis.skip (hardware: real time passes)
     check, note_overrun, trip = sup.check, sup.note_overrun, sup.trip
-    overruns = skipped = ran = 0
+    overruns = skipped = ran = stale = 0
     late_max = 0
     last_i = 0.0
     rt_report: list[dict[str, Any]] = []
@@ -185,7 +190,10 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
             write(i)
             if axis.fault_code != FAULT_NONE and sup.fault_code == FAULT_NONE:
                 trip(axis.fault_code, axis.fault_detail)           # heard in write(): same tick
-            x[k] = xk
+            if axis.stale:
+                stale += 1                     # not a measurement: left NaN, interpolated after the run
+            else:
+                x[k] = xk
             cmd[k] = i
             last_i = i
             ran += 1
@@ -214,6 +222,11 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
                                 f"amplifier disabled, no design written", aborted)
     rec = _record(x, cmd, period_s, delay_periods, ticks_run=ran, overruns=overruns, skipped=skipped,
                   late_max_s=late_max * 1e-9, start_m=start_m, rt_report=rt_report)
+    rec.stale_samples = stale
+    if stale > max_stale_fraction * n:
+        raise DesignError(f"refused to build a design: {stale} of {n} samples ({100 * stale / n:.1f} %) were "
+                          f"the interferometer's last good position, not a measurement (bad frames within its "
+                          f"bad_frame_tolerance: a device stall?; limit {100 * max_stale_fraction:g} %); repeat the experiment")
     if rec.overrun_fraction > max_overrun_fraction:
         raise DesignError(f"refused to build a design: {skipped} of {n} ticks ({100 * rec.overrun_fraction:.1f} %) "
                           f"were skipped by {overruns} deadline overruns (limit {100 * max_overrun_fraction:g} %); "
@@ -224,7 +237,7 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
 
 def _record(x: list[float], cmd: list[float], period_s: float, delay_periods: int, *, ticks_run: int,
             overruns: int, skipped: int, late_max_s: float, start_m: float, rt_report: list) -> RtRecord:
-    """The run's lists -> RtRecord: skipped ticks' samples interpolated, the applied current
+    """The run's lists -> RtRecord: skipped and stale ticks' samples (NaN) interpolated, the applied current
     = the command delayed by `delay_periods` (eq. 3: i(k) = u(k - d))."""
     n = len(x)
     xa = np.asarray(x, dtype=float)
@@ -239,4 +252,4 @@ def _record(x: list[float], cmd: list[float], period_s: float, delay_periods: in
     applied = np.concatenate([np.zeros(d), c[:-d]]) if d > 0 else c.copy()
     return RtRecord(t_s=idx * period_s, x_m=xa, applied_a=applied, command_a=c, ticks=n, ticks_run=ticks_run,
                     overruns=overruns, skipped_ticks=skipped, late_max_s=late_max_s, start_m=start_m,
-                    rt_report=rt_report)
+                    rt_report=rt_report, measured=ok)

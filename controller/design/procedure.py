@@ -95,16 +95,53 @@ def smooth_derivatives(t_s: np.ndarray, x_m: np.ndarray, window_s: float = 0.01)
     return v, a
 
 
+#: filled-in runs up to this long are harmless to K: the worst place in the pulse of the
+#: committed sim record changes K by 0.01 / 0.04 / 0.10 / 0.20 % for 1-4 samples, 0.54 /
+#: 1.15 / 4.1 % for 6 / 8 / 12 (linear interpolation against a smooth trajectory)
+SHORT_GAP_SAMPLES = 4
+
+
+def near_unmeasured(measured: np.ndarray, half_width: int, short_gap: int = SHORT_GAP_SAMPLES) -> np.ndarray:
+    """True where a sample lies within `half_width` samples of a run of more than
+    `short_gap` samples that were not measured (skipped, stale or bridged: filled in by
+    interpolation): a smoothed derivative there is partly the interpolation's."""
+    gap = ~np.asarray(measured, dtype=bool)
+    if not gap.any():
+        return gap
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], gap.astype(np.int8), [0]])))
+    long_gap = np.zeros(gap.size)
+    for start, end in zip(edges[::2], edges[1::2]):
+        if end - start > short_gap:
+            long_gap[start:end] = 1.0
+    if not long_gap.any():
+        return np.zeros(gap.size, dtype=bool)
+    return np.convolve(long_gap, np.ones(2 * half_width + 1), mode="same") > 0.0
+
+
 def identify(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, guard_s: float = 0.01,
-             v_min_m_per_s: float = 2e-3) -> Identified:
+             v_min_m_per_s: float = 2e-3, measured: np.ndarray | None = None) -> Identified:
     """Fit eq. 1, a = K i - alpha v - f sign(v), by least squares over the sliding part
-    of the record, away (guard_s) from the current switches."""
+    of the record, away (guard_s) from the current switches and, given `measured`,
+    from the samples that were filled in (their acceleration is the straight line of
+    the interpolation: a 12-sample gap in every 300 took 3-5 % off K)."""
     v, a = smooth_derivatives(t_s, x_m)
     switch = np.flatnonzero(np.diff(i_applied_a) != 0.0)
     ok = np.abs(v) > v_min_m_per_s
     for j in switch:
         ok &= np.abs(t_s - t_s[j]) > guard_s
     ok[: int(guard_s / (t_s[1] - t_s[0]))] = False
+    if measured is not None:
+        # K rests on the few samples of the pulse away from its switches (16 of 2718 in
+        # the committed sim design's record): a gap near them leaves none to fit K on
+        dt = float(t_s[1] - t_s[0])
+        pulse = int(np.count_nonzero(ok & (i_applied_a != 0.0)))
+        ok &= ~near_unmeasured(measured, max(7, int(round(0.01 / dt)) | 1))   # smooth_derivatives' a window
+        left = int(np.count_nonzero(ok & (i_applied_a != 0.0)))
+        if left < max(5, pulse // 2):
+            raise DesignError(f"the open-loop record's pulse was not measured throughout: {pulse - left} of the "
+                              f"{pulse} samples K is fitted on lie near a run of more than {SHORT_GAP_SAMPLES} "
+                              f"filled-in ones (skipped ticks, stale or bridged positions: a device stall?); "
+                              f"repeat the experiment")
     if ok.sum() < 20:
         raise DesignError("open-loop record too short or too slow to identify the plant gain")
     A = np.column_stack([i_applied_a[ok], -v[ok], -np.sign(v[ok])])
@@ -195,7 +232,7 @@ def repair_glitches(t_s: np.ndarray, x_m: np.ndarray, accel_limit_m_per_s2: floa
     returns the last good sample) followed by a jump; both give a second difference far
     beyond the largest acceleration the amplifier can cause (Kf I_max / M ~ 3.5 m/s^2;
     one interferometer count is 0.008 m/s^2 at 400 us). The held stretch before a jump
-    is bridged too. Returns the repaired copy and the number of samples bridged; raises
+    is bridged too. Returns the repaired copy and the mask of the samples bridged; raises
     DesignError when more than `max_fraction` of the record had to be bridged."""
     x = np.array(x_m, dtype=float)
     n = x.size
@@ -217,15 +254,21 @@ def repair_glitches(t_s: np.ndarray, x_m: np.ndarray, accel_limit_m_per_s2: floa
     if n_bad:
         good = ~bad
         x[bad] = np.interp(np.flatnonzero(bad), np.flatnonzero(good), x[good])
-    return x, n_bad
+    return x, bad
 
 
 def design_from_record(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, beta_1_per_s: float = 110.0,
-                       n: int = 3, zeta: float = 0.565, wn_rad_per_s: float = 45.74, source: str = "") -> tuple[NctfDesign, dict]:
-    """Steps I-IV from one open-loop record. Returns the design and the intermediate
-    data (for the figure and the report)."""
-    x_m, n_bridged = repair_glitches(t_s, x_m)
-    ident = identify(t_s, x_m, i_applied_a)
+                       n: int = 3, zeta: float = 0.565, wn_rad_per_s: float = 45.74, source: str = "",
+                       measured: np.ndarray | None = None) -> tuple[NctfDesign, dict]:
+    """Steps I-IV from one open-loop record. `measured` (optional): False where the
+    record's sample was filled in (a skipped tick, a stale position); K is fitted away
+    from those and from the samples repair_glitches bridges. Returns the design and the
+    intermediate data (for the figure and the report)."""
+    x_m, bridged = repair_glitches(t_s, x_m)
+    n_bridged = int(bridged.sum())
+    if measured is not None or n_bridged:
+        measured = (np.ones(x_m.size, dtype=bool) if measured is None else np.asarray(measured, dtype=bool)) & ~bridged
+    ident = identify(t_s, x_m, i_applied_a, measured=measured)
     s, speed, decel = measured_nct(t_s, x_m, i_applied_a)
     nct_e, nct_de, e_l = build_nct(s, speed, beta_1_per_s)
     delta = beta_1_per_s  # section 3.2 II: same inclination as the NCT

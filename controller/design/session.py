@@ -48,9 +48,12 @@ def _plan(stage: StageParams, pulse: Pulse, start_m: float, travel_limit_m: floa
                          start_m=start_m, travel_limit_m=travel_limit_m)
 
 
-def _design(t: np.ndarray, x: np.ndarray, i: np.ndarray, choices: Choices, source: str):
-    return dp.design_from_record(t, x, i, beta_1_per_s=choices.beta_1_per_s, n=choices.n, zeta=choices.zeta,
-                                 wn_rad_per_s=choices.wn_rad_per_s, source=source)
+def _design(t: np.ndarray, x: np.ndarray, i: np.ndarray, choices: Choices, source: str,
+            measured: np.ndarray | None = None):
+    design, info = dp.design_from_record(t, x, i, beta_1_per_s=choices.beta_1_per_s, n=choices.n, zeta=choices.zeta,
+                                         wn_rad_per_s=choices.wn_rad_per_s, source=source, measured=measured)
+    info["measured"] = measured
+    return design, info
 
 
 def on_sim(stage: StageParams, pulse: Pulse, choices: Choices, source: str, *, period_s: float = 400e-6,
@@ -66,7 +69,7 @@ def on_sim(stage: StageParams, pulse: Pulse, choices: Choices, source: str, *, p
                             clock=VirtualClock(), delay_periods=delay)
     finally:
         axis.close()
-    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source)
+    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured)
     info["backend"] = "sim"
     return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
@@ -114,7 +117,7 @@ def on_deployment(dep: Any, pulse: Pulse, choices: Choices, source: str, *, stag
                                 start_m=start_m, stop=stop)
         finally:
             axis.close()
-    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source)
+    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured)
     info.update(backend=dep_backend, rt=rec, delay_periods=delay, config=str(dep.path))
     return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
@@ -124,24 +127,28 @@ def from_saved(path: str | Path, choices: Choices, source: str) -> Result:
     try:
         with np.load(path) as z:
             t, x, i_applied = z["t_s"], z["x_m"], z["i_applied_a"]
+            measured = z["measured"] if "measured" in z.files else None   # records before 2026-12-18 have none
             plan = dp.PulsePlan(current_a=float(z["pulse_current_a"]), duration_s=float(z["pulse_duration_s"]),
                                 record_s=float(t[-1] + (t[1] - t[0])), predicted_peak_speed_m_per_s=float("nan"),
                                 predicted_travel_m=float(z["predicted_travel_m"]))
             backend = f"{z['backend']} (saved record {path})"
     except (OSError, KeyError, ValueError) as exc:
         raise DesignError(f"{path}: not an open-loop record saved by nctf design --record ({exc})") from None
-    design, info = _design(t, x, i_applied, choices, source)
+    design, info = _design(t, x, i_applied, choices, source, measured)
     info["backend"] = backend
     return design, info, plan, (t, x, i_applied)
 
 
-def save_record(path: str | Path, plan: dp.PulsePlan, record: tuple, backend: str) -> None:
-    """The open-loop record as .npz (t_s, x_m, i_applied_a and the pulse), for from_saved."""
+def save_record(path: str | Path, plan: dp.PulsePlan, record: tuple, backend: str,
+                measured: np.ndarray | None = None) -> None:
+    """The open-loop record as .npz (t_s, x_m, i_applied_a, which samples were measured,
+    and the pulse), for from_saved."""
     t, x, i_applied = record
     Path(path).parent.mkdir(parents=True, exist_ok=True)
+    extra = {} if measured is None else {"measured": np.asarray(measured, dtype=bool)}
     np.savez_compressed(path, t_s=t, x_m=x, i_applied_a=i_applied, pulse_current_a=plan.current_a,
                         pulse_duration_s=plan.duration_s, predicted_travel_m=plan.predicted_travel_m,
-                        backend=backend)
+                        backend=backend, **extra)
 
 
 def describe(design: Any, info: dict[str, Any], plan: dp.PulsePlan) -> str:
@@ -158,7 +165,8 @@ def describe(design: Any, info: dict[str, Any], plan: dp.PulsePlan) -> str:
         applied = ", ".join(r["step"] for r in rec.rt_report if r["applied"]) or "none"
         header += (f"\nreal-time run from {info['config']} at {rec.t_s[1] * 1e6:.0f} us: start {rec.start_m * 1e3:.4f} mm, "
                    f"{rec.ticks} ticks, {rec.overruns} overruns ({rec.skipped_ticks} ticks skipped, "
-                   f"{100 * rec.overrun_fraction:.2f} %), max lateness {rec.late_max_s * 1e6:.0f} us; "
+                   f"{100 * rec.overrun_fraction:.2f} %), {rec.stale_samples} stale samples interpolated, "
+                   f"max lateness {rec.late_max_s * 1e6:.0f} us; "
                    f"applied current = command delayed {info['delay_periods']} period(s) (eq. 3); "
                    f"real-time set-up applied: {applied}")
     fr = info["friction"]
