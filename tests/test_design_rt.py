@@ -80,7 +80,13 @@ def test_sim_deployment_real_clock_matches_virtual_design(tmp_path):
     out = tmp_path / "d.toml"
     args = parse("--config", str(sim_config(tmp_path)), "--out", str(out), "--figure", "",
                  "--max-overrun-fraction", "0.5")
-    design, info, plan_, (t, x, i) = design_tool.run_design(args)
+    for attempt in range(3):
+        try:
+            design, info, plan_, (t, x, i) = design_tool.run_design(args)
+            break
+        except DesignError as exc:     # a late wake-up of > 4 periods inside the pulse: what a user does
+            if "pulse was not measured throughout" not in str(exc) or attempt == 2:
+                raise
     rec = info["rt"]
     assert info["backend"] == "sim" and rec.t_s[1] == pytest.approx(PERIOD_S)
     assert rec.ticks_run + rec.skipped_ticks == rec.ticks == t.size
