@@ -9,6 +9,7 @@
     auth     what CURVE authentication costs: round trips and telemetry with and without (tools/bench_auth.py)
     upload   what 100k-point trajectory uploads cost the core: skipped periods by cause (tools/bench_upload.py)
     accept   the core's work to take one request from the channel: trajectories against a hold (tools/bench_accept.py)
+    stale    stale positions (tolerated bad frames): a move's error held against the old loop, K's error (tools/bench_stale.py)
 
 Medians over repeats measured in one run; the machine is shared and noisy.
 """
@@ -24,7 +25,7 @@ import time
 
 from controller.laws.base import LAW_NAMES
 
-WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth", "upload", "accept")
+WHAT = ("laws", "sim", "loop", "drivers", "tracking", "stress", "auth", "upload", "accept", "stale")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     module = importlib.import_module({"loop": "tools.bench_loop", "drivers": "tools.bench_drivers",
                                      "tracking": "tools.bench_tracking", "stress": "tools.bench_stress",
                                      "auth": "tools.bench_auth", "upload": "tools.bench_upload",
-                                     "accept": "tools.bench_accept"}[args.what])
+                                     "accept": "tools.bench_accept", "stale": "tools.bench_stale"}[args.what])
     sub = argparse.ArgumentParser(prog=f"nctf bench {args.what}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.rest)) or 0)
