@@ -378,6 +378,31 @@ def test_switching_the_law_while_holding_against_a_force_keeps_the_current(to):
     assert h.svc.axis.state == ACTIVE
 
 
+@pytest.mark.parametrize("to", ["cm", "pddo-b"])
+def test_a_law_switch_inside_a_stale_burst_keeps_the_current_and_the_position(to):
+    """The switch comes 10 reads into a burst of 25 stale ones while holding against a
+    force: the rest of the burst holds the present current (the switch restarts the
+    gap with it; holding 0 A there would drop the stage by the force), and the new
+    law takes over without a step when the frames come back."""
+    h = Harness(stage={"disturbance_force_n": 0.5}, loop={"feedforward": False})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(int(2.0 / T))
+    st = ok(h.cmd("status"))
+    i0, x0 = st["i"], st["x"]
+    h.svc.axis.drop_frames(25)
+    h.ticks(10)
+    ok(h.cmd("controller", name=to))
+    h.ticks(int(0.5 / T))
+    tr = h.trace()
+    n = int(0.5 / T) + 10
+    i_after, x_after = tr["i"][-n:], tr["x"][-n:]
+    assert np.count_nonzero(tr["flags"][-n:] & FLAG_STALE) == 25
+    assert np.max(np.abs(i_after - i0)) < 0.05 * abs(i0), (np.max(np.abs(i_after - i0)), i0)
+    assert np.max(np.abs(x_after - x0)) < 50e-9
+    assert h.svc.axis.state == ACTIVE
+
+
 # -- what an overrun came from ------------------------------------------------------------------------
 def test_overrun_causes_tell_a_late_wake_up_from_a_long_device_read():
     """The status says what each overrun came from: a wake-up that came late after the

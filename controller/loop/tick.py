@@ -75,6 +75,9 @@ class ControlLoop:
         law.ff_dist_a = self.law.ff_dist_a
         law.seed_current(self.current_a if self.axis.state == ACTIVE else 0.0, self.reference.last_m, self.x_m)
         self.law = law
+        # the new law starts here: a gap of stale positions it would be caught up over
+        # starts here too (its first step() is at rest from this point)
+        self._seen(self.reference.last_m, self.x_m, self.current_a - law.ff_a if self.axis.state == ACTIVE else 0.0)
 
     def set_feedforward(self, ff: Feedforward | None, enabled: bool) -> None:
         """Install / switch the feedforward (outside the tick). Switching on starts its
