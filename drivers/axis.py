@@ -138,7 +138,7 @@ class HwAxis(Axis):
         if (self._ifm_lost or self._amp_lost) and not self._reopen_lost():
             return False
         try:
-            ifm.resync()
+            ifm.wait_quiet()
             ifm.check_status()
             ifm.check_timing()
         except HalError as exc:

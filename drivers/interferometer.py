@@ -89,6 +89,7 @@ class Interferometer:
         self.bad_frames = 0
         self.late_frames = 0
         self.identity = ""
+        self._period_s = 0.0
 
     # -- set-up (not tick-safe) ----------------------------------------------------
     def open(self, period_s: float) -> None:
@@ -128,6 +129,7 @@ class Interferometer:
                 s.close()
         self._ser, self._fd = ser, fd
         self._rl = [fd]
+        self._period_s = period_s
         self.resync()
 
     def close(self) -> None:
@@ -212,6 +214,40 @@ class Interferometer:
                            device=self.device)
         self.position_m = count * self.m_per_count
 
+    #: reset waits for the line to be silent for this, plus two trigger spacings of the
+    #: faulted loop (2 x (frame_timeout_s + period)), before its status request: the loop
+    #: triggers in every state, so a slow board still has answers in flight
+    QUIET_S = 5e-3
+
+    def wait_quiet(self) -> None:
+        """Read and drop what arrives until the line has been silent for QUIET_S, at most
+        startup_timeout_s: the answers to the loop's earlier triggers must not be taken
+        for the answers to reset's own requests (a board that answers 0.3 s late has
+        ~750 of them in flight; after a resync() the driver takes any sequence number,
+        and it locked onto that delayed stream: a reset accepted, the loop closed on
+        0.3 s old positions). Raises HalError if the line never goes quiet."""
+        self._require_open()
+        quiet_s = self.QUIET_S + 2.0 * (self._timeout_s + self._period_s)
+        start = last = time.monotonic()
+        dropped = 0
+        while True:
+            now = time.monotonic()
+            if now - last >= quiet_s:
+                break
+            if now - start > self.cfg.startup_timeout_s:
+                raise HalError(
+                    f"still receiving answers to earlier triggers after {self.cfg.startup_timeout_s:g} s "
+                    f"({dropped} bytes): the board answers far later than frame_timeout_s = "
+                    f"{self._timeout_s * 1e6:.0f} us", code="sensor", device=self.device)
+            r, _, _ = select.select(self._rl, (), (), quiet_s - (now - last))
+            if r:
+                got = os.read(self._fd, 4096)
+                if not got:
+                    raise HalError("the link closed (end of file)", code="sensor", device=self.device)
+                dropped += len(got)
+                last = time.monotonic()
+        self.resync()
+
     def check_timing(self) -> None:
         """Sample as the loop does (one trigger, frame_timeout_s) until one good frame,
         at most bad_frame_tolerance + 1 times (3 at least): a board that answers the
@@ -221,6 +257,7 @@ class Interferometer:
         trigger's answer must carry, so an answer to an earlier trigger is not taken for
         it (after a resync() the first frame of any number is accepted)."""
         tries = max(self._tolerance + 1, 3)
+        late0 = self.late_frames
         for _ in range(tries):
             code = self.sample()
             if code == FAULT_NONE and not self.stale:
@@ -228,7 +265,8 @@ class Interferometer:
                 return
             if code == FAULT_BEAM:
                 break
-        detail = self.detail
+        late = self.late_frames - late0
+        detail = (f"{late} answers came after their trigger's timeout" if late else self.detail)
         self.resync()
         raise HalError(
             f"answers its start-up requests, but no good position frame within frame_timeout_s = "

@@ -232,6 +232,36 @@ def test_a_board_slower_than_the_loops_frame_timeout_is_refused_at_reset_and_con
     assert "frame_timeout_s = 50000 us" in str(exc.value) and "first tick" in str(exc.value)
 
 
+def test_reset_is_not_fooled_by_the_answers_to_the_loops_earlier_triggers(emu):
+    """The loop triggers in fault too: a board answering 0.3 s late has a stream of
+    answers in flight when reset runs. Taken for the answers to reset's own requests
+    (one per trigger of the faulted loop, inside the 50 ms timeout), they passed the check, and
+    the loop then closed on 0.3 s old positions (a review drove the emulated table into
+    its end stop that way). reset waits for the line to go quiet first."""
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    ax.configure(PERIOD_S)
+    try:
+        ax.enable()
+        run_ticks(ax, 0.0, 3)
+        emu.command("beam_lost 1")
+        run_ticks(ax, 0.0, 3)
+        assert ax.state == FAULT
+        emu.command("beam_lost 0")
+        emu.command("sensor_delay_s 0.3")
+        for _ in range(3):                           # before the fix: accepted 4 times in 5
+            run_ticks(ax, 0.0, 40, dt_s=400e-6)      # the faulted loop's triggers (each waits up to 50 ms)
+            assert ax.reset() is False and ax.state == FAULT
+            assert "frame_timeout_s = 50000 us" in ax.fault_detail, ax.fault_detail
+        emu.command("sensor_delay_s 1.5")            # the stream lasts 1.5 s, the status answer too (< 2 s)
+        run_ticks(ax, 0.0, 40, dt_s=400e-6)
+        assert ax.reset() is False and ax.state == FAULT
+        emu.command("clear")
+        time.sleep(1.6)                              # the last delayed answers arrive
+        assert ax.reset() is True and ax.state == INACTIVE, ax.fault_detail
+    finally:
+        ax.close()
+
+
 def test_configure_fails_naming_the_device_when_the_drive_is_faulted(emu):
     emu.command("amp_fault 0x3210")
     ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
