@@ -170,6 +170,46 @@ def test_after_a_stale_burst_the_law_is_caught_up_without_a_derivative_kick():
     assert abs(float(fix["integral"][j]) - int_ref) < 0.2 * abs(int_before - int_ref)
 
 
+def test_a_disable_and_enable_inside_a_stale_burst_start_the_law_afresh():
+    """disable and enable back to back (one tick window allows 4 commands) while stale
+    reads go on: the re-enabled loop holds no current from before the disable and does
+    not catch the new law up over samples from before it (a review saw the old -0.53 A
+    held for 15 more ticks)."""
+    h = Harness(stage={"disturbance_force_n": 3.0}, loop={"feedforward": False})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(int(1.0 / T))
+    assert abs(h.svc.loop.current_a) > 0.4
+    h.svc.axis.drop_frames(20)
+    h.ticks(5)
+    ok(h.cmd("disable"))
+    ok(h.cmd("enable"))
+    h.ticks(15)                                          # the rest of the burst, active again
+    tr = h.trace()
+    assert np.all(tr["flags"][-15:] & FLAG_STALE) and np.all(tr["i"][-15:] == 0.0)
+
+
+def test_stale_reads_between_overruns_are_limited_in_time_not_in_reads():
+    """bad_frame_tolerance counts reads; with an overrun before each, 25 reads were 310 ms
+    without a measurement. The loop counts the periods: beyond max_stall_s (20 ms = 50
+    periods here) it is a sensor fault with zero current."""
+    clock = VirtualClock()
+    h = Harness(clock=clock, rt={"max_stall_s": 20e-3, "overrun_fault_count": 1000})
+    h.ticks(10)
+    ok(h.cmd("enable"))
+    h.ticks(200)
+    h.svc.axis.drop_frames(25)
+    for j in range(4):                                   # 4 wake-ups 12 ms late (< max_stall_s): 30 skipped each
+        clock.add_lateness(clock._waits + 2 + 3 * j, 12e-3)
+    h.ticks(20)
+    st = ok(h.cmd("status"))
+    assert st["state"] == "fault" and st["fault"] == "sensor" and "max_stall_s" in st["fault_detail"], st
+    assert st["stalls"] == 0
+    tr = h.trace()
+    j = int(np.flatnonzero(tr["flags"] & FLAG_FAULT)[0])
+    assert np.all(tr["i"][j:] == 0.0) and np.all(tr["flags"][:j][-3:] & FLAG_STALE)
+
+
 def test_holding_still_through_the_largest_tolerated_burst_keeps_the_position():
     h = Harness()
     h.ticks(10)

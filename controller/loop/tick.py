@@ -43,6 +43,11 @@ class ControlLoop:
         self._x_seen_m = 0.0
         self._feedback_a = 0.0   # its output without the feedforward (held while stale)
         self._jump_since_m = 0.0 # reference jumps since then (already given to the law)
+        #: the longest the law may go without a measurement (stale positions and the
+        #: periods skipped between them), in periods; beyond it a sensor fault. 0: no
+        #: limit. The service sets it from [rt] max_stall_s: bad_frame_tolerance counts
+        #: reads, and 25 stale reads each after an overrun were 310 ms blind (a review)
+        self.max_blind_periods = 0
         self.error: BaseException | None = None   # the exception an internal fault came from
         #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
         self._skip = getattr(axis, "skip", None)
@@ -56,6 +61,7 @@ class ControlLoop:
         """Hold the present position and energise: no jump in reference or current."""
         self.reference.reset(self.x_m)
         self.law.reset(self.x_m, self.x_m)
+        self._seen(self.x_m, self.x_m, 0.0)      # a gap of stale positions before does not carry over
         if self.feedforward is not None:
             self.feedforward.reset(self.x_m)
         self.axis.enable()
@@ -64,6 +70,7 @@ class ControlLoop:
         self.axis.disable()
         self.current_a = 0.0                 # what the amplifier now carries (status `i`)
         self.reference.reset(self.x_m)
+        self._seen(self.x_m, self.x_m, 0.0)
 
     def set_law(self, law: Law) -> None:
         """Switch the law bumplessly: the new law starts from the present error at rest
@@ -155,6 +162,9 @@ class ControlLoop:
                     self._unseen += 1 + skipped
                     self._jump_since_m += ref.jump_m
                     i = self._feedback_a + law.ff_a
+                    if 0 < self.max_blind_periods < self._unseen:
+                        sup.trip(FAULT_SENSOR, _D_BLIND)
+                        i = 0.0
                 else:
                     missed = skipped + self._unseen
                     if missed > 0:                   # advance the law over the periods it did not see
@@ -201,6 +211,7 @@ _monotonic_ns = time.monotonic_ns   # the clock of controller.rt.clock
 #: beyond this a reading is not a position on any stage (and NaN fails the test too)
 _X_MAX_M = 1.0
 _D_NONFINITE = "non-finite or absurd position reading"
+_D_BLIND = "no position measurement for longer than max_stall_s (stale frames and overruns)"
 
 
 def _lost(sup: Supervisor, axis: Axis, code: int, device: str, exc: OSError) -> None:

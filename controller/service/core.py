@@ -113,6 +113,7 @@ class Service:
         self.late_max_s = 0.0
         self.compute_max_s = 0.0
         self.max_stall_ticks = max(1, int(cfg.rt.max_stall_s / self.period_s))
+        self.loop.max_blind_periods = self.max_stall_ticks   # stale positions: the same limit in time
         self.stalls = 0
         self.deferred_periods = 0     # periods whose after-phase waited for the next (_loop)
         self.wake_late_max_ns = 0     # the latest wake-up seen, before the skip [ns]
