@@ -156,6 +156,15 @@ def test_redesign_from_a_saved_record_without_moving_the_stage(tmp_path):
     assert d2.beta_1_per_s == 80 and d2.nct_de_m_per_s[1] / d2.nct_e_m[1] == pytest.approx(80)
     assert d2.td_s == pytest.approx(1 / 160) and d2.nct_e_m[1] > d1.nct_e_m[1]   # a flatter line meets the curve later
     assert "saved record" in out2.read_text()
+    assert "0 samples filled in" in out1.read_text() and "0 samples filled in" in out2.read_text()
+    with np.load(rec) as z:                     # a record saved before it had `measured`
+        old = {k: z[k] for k in z.files if k != "measured"}
+        assert z["measured"].all() and z["measured"].size == z["x_m"].size
+    np.savez(tmp_path / "old.npz", **old)
+    out3 = tmp_path / "d3.toml"
+    assert design_tool.run(run_tool("--out", str(out3), "--figure", "", "--from-record", str(tmp_path / "old.npz"))) == 0
+    assert "does not say which samples were measured" in out3.read_text()
+    assert load_design(out3).gain_m_per_s2_per_a == d1.gain_m_per_s2_per_a
 
 
 def test_from_record_rejects_a_file_that_is_not_a_record(tmp_path, capsys):

@@ -160,6 +160,12 @@ def describe(design: Any, info: dict[str, Any], plan: dp.PulsePlan) -> str:
               f"{ident.gain_m_per_s2_per_a:.4f} m/s^2/A, alpha = {ident.alpha_1_per_s:.3f} 1/s, "
               f"friction = {ident.friction_m_per_s2:.4f} m/s^2; e_L = {info['e_l_m'] * 1e6:.2f} um; "
               f"{info['bridged_samples']} record samples bridged (device stalls)")
+    measured = info.get("measured")
+    if measured is None:
+        header += ("; the record does not say which samples were measured (saved before 2026-12-18): "
+                   "filled-in runs near the pulse not checked")
+    else:
+        header += f"; {int(np.count_nonzero(~np.asarray(measured, dtype=bool)))} samples filled in (skipped ticks, stale positions)"
     rec = info.get("rt")
     if rec is not None:
         applied = ", ".join(r["step"] for r in rec.rt_report if r["applied"]) or "none"
