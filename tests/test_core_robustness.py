@@ -97,6 +97,9 @@ def test_after_an_overrun_the_law_is_advanced_over_the_real_elapsed_time():
 
 
 # -- a tolerated bad frame is not a measurement ------------------------------------------------------------
+STATUS_AFTER: dict = {}     # the status at the end of the last run_move_with_stale_frames
+
+
 def run_move_with_stale_frames(burst: int, at_s: float, flagged: bool = True, ff: bool = True,
                                catch_up: bool = True) -> tuple[dict, np.ndarray]:
     """A 2 mm move (10 mm/s, 0.5 m/s^2); from `at_s` on the axis answers `burst` reads
@@ -124,16 +127,20 @@ def run_move_with_stale_frames(burst: int, at_s: float, flagged: bool = True, ff
             ax.drop_frames(burst)
         h.ticks(1)
         true_e[n] = loop.xr_m - ax.stage.position_m
+    STATUS_AFTER.update(ok(h.cmd("status")))
     return h.trace(), true_e
+
 
 
 @pytest.mark.parametrize("at_s", [0.02, 0.2])        # end of acceleration, start of deceleration
 def test_a_tolerated_bad_frame_holds_the_feedback_current_and_the_law_catches_up(at_s):
     tr_clean, e_clean = run_move_with_stale_frames(0, at_s)
     tr, e_held = run_move_with_stale_frames(25, at_s)
+    stale_ticks = STATUS_AFTER["stale_ticks"]
     _, e_frozen = run_move_with_stale_frames(25, at_s, flagged=False)
     stale = np.flatnonzero(tr["flags"] & FLAG_STALE)
     assert stale.size == 25 and np.all(np.diff(stale) == 1)         # every stale tick is flagged
+    assert stale_ticks == 25                                         # and counted in the status
     run = slice(stale[0] - 1, stale[-1] + 1)                         # the last good tick and the gap
     assert np.all(tr["x"][run] == tr["x"][stale[0] - 1])             # the frozen position is recorded as such
     fb = tr["i"][run] - tr["i_ff"][run]

@@ -48,6 +48,7 @@ class ControlLoop:
         #: limit. The service sets it from [rt] max_stall_s: bad_frame_tolerance counts
         #: reads, and 25 stale reads each after an overrun were 310 ms blind (a review)
         self.max_blind_periods = 0
+        self.stale_ticks = 0     # active ticks on a stale position since start (status `stale_ticks`)
         self.error: BaseException | None = None   # the exception an internal fault came from
         #: the sim backend's skip(n): real time passes for it only when told (hardware: None)
         self._skip = getattr(axis, "skip", None)
@@ -160,6 +161,7 @@ class ControlLoop:
                     # reference (it needs no measurement), step the law on the next good
                     # frame over the whole gap (docs/service.md, "A tolerated bad frame")
                     self._unseen += 1 + skipped
+                    self.stale_ticks += 1
                     self._jump_since_m += ref.jump_m
                     i = self._feedback_a + law.ff_a
                     if 0 < self.max_blind_periods < self._unseen:

@@ -169,6 +169,7 @@ class Service:
             "logs_dropped": ch.dropped[b"log"] if ch else 0,
             "overrun_causes": {c: list(v) for c, v in self.overrun_causes.items()},
             "device_counters": self._device_counters() if self._device_counters is not None else {},
+            "stale_ticks": self.loop.stale_ticks,
             "stalls": self.stalls, "deferred_periods": self.deferred_periods, "wake_late_max_s": self.wake_late_max_ns * 1e-9, "frontend_connected": self.frontend_connected,
             "frontend_losses": self.frontend_losses,
             "requests": self.requests,
