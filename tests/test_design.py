@@ -167,6 +167,18 @@ def test_redesign_from_a_saved_record_without_moving_the_stage(tmp_path):
     assert load_design(out3).gain_m_per_s2_per_a == d1.gain_m_per_s2_per_a
 
 
+def test_a_refused_design_still_saves_the_run_it_made(tmp_path, capsys):
+    """The experiment ran (the stage moved) and steps II-IV refused it: --record keeps
+    the run for inspection, and nothing else is written."""
+    rec, out = tmp_path / "rec.npz", tmp_path / "d.toml"
+    assert design_tool.run(run_tool("--out", str(out), "--figure", "", "--record", str(rec), "--beta", "0.001")) == 2
+    err = capsys.readouterr().err
+    assert "never meets the measured NCT" in err and "wrote the refused run's open-loop record" in err
+    assert not out.exists()
+    with np.load(rec) as z:
+        assert z["x_m"].size == z["measured"].size > 2000 and z["x_m"][-1] > 5e-3   # the pulse moved the table
+
+
 def test_from_record_rejects_a_file_that_is_not_a_record(tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     np.savez(bad, a=np.zeros(3))

@@ -145,6 +145,12 @@ def run(args: argparse.Namespace) -> int:
         return 3
     except DesignError as exc:            # refused (travel, overruns, clamp) or the record does not fit
         print(f"nctf design: {exc}", file=sys.stderr)
+        refused = getattr(exc, "record", None)
+        if refused is not None and getattr(args, "record", None):   # the run happened: keep it for inspection
+            plan, record, backend, measured = refused
+            session.save_record(args.record, plan, record, backend, measured)
+            print(f"nctf design: wrote the refused run's open-loop record {args.record} (numpy.load; nctf design --from-record)",
+                  file=sys.stderr)
         return 2
     except NctfError as exc:              # config or device errors at start-up
         print(f"nctf design: {exc}", file=sys.stderr)

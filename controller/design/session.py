@@ -49,9 +49,18 @@ def _plan(stage: StageParams, pulse: Pulse, start_m: float, travel_limit_m: floa
 
 
 def _design(t: np.ndarray, x: np.ndarray, i: np.ndarray, choices: Choices, source: str,
-            measured: np.ndarray | None = None):
-    design, info = dp.design_from_record(t, x, i, beta_1_per_s=choices.beta_1_per_s, n=choices.n, zeta=choices.zeta,
-                                         wn_rad_per_s=choices.wn_rad_per_s, source=source, measured=measured)
+            measured: np.ndarray | None = None, plan: dp.PulsePlan | None = None, backend: str = ""):
+    """Steps II-IV. A refusal (DesignError) carries the record as `exc.record` = (plan,
+    (t, x, i), backend, measured) when `plan` is given, so that --record can still save
+    the run for inspection."""
+    try:
+        design, info = dp.design_from_record(t, x, i, beta_1_per_s=choices.beta_1_per_s, n=choices.n,
+                                             zeta=choices.zeta, wn_rad_per_s=choices.wn_rad_per_s, source=source,
+                                             measured=measured)
+    except DesignError as exc:
+        if plan is not None:
+            exc.record = (plan, (t, x, i), backend, measured)
+        raise
     info["measured"] = measured
     return design, info
 
@@ -69,7 +78,7 @@ def on_sim(stage: StageParams, pulse: Pulse, choices: Choices, source: str, *, p
                             clock=VirtualClock(), delay_periods=delay)
     finally:
         axis.close()
-    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured)
+    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured, plan, "sim")
     info["backend"] = "sim"
     return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
@@ -117,7 +126,7 @@ def on_deployment(dep: Any, pulse: Pulse, choices: Choices, source: str, *, stag
                                 start_m=start_m, stop=stop)
         finally:
             axis.close()
-    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured)
+    design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured, plan, dep_backend)
     info.update(backend=dep_backend, rt=rec, delay_periods=delay, config=str(dep.path))
     return design, info, plan, (rec.t_s, rec.x_m, rec.applied_a)
 
