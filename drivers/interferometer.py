@@ -220,12 +220,13 @@ class Interferometer:
     QUIET_S = 5e-3
 
     def wait_quiet(self) -> None:
-        """Read and drop what arrives until the line has been silent for QUIET_S, at most
-        startup_timeout_s: the answers to the loop's earlier triggers must not be taken
+        """Read and drop what arrives until the line has been silent for QUIET_S +
+        2 x (frame_timeout_s + period), at most startup_timeout_s: the answers to the loop's earlier triggers must not be taken
         for the answers to reset's own requests (a board that answers 0.3 s late has
         ~750 of them in flight; after a resync() the driver takes any sequence number,
         and it locked onto that delayed stream: a reset accepted, the loop closed on
-        0.3 s old positions). Raises HalError if the line never goes quiet."""
+        0.3 s old positions). Raises HalError if the line never goes quiet. The status
+        request after it (read_status) resyncs."""
         self._require_open()
         quiet_s = self.QUIET_S + 2.0 * (self._timeout_s + self._period_s)
         start = last = time.monotonic()
@@ -246,7 +247,6 @@ class Interferometer:
                     raise HalError("the link closed (end of file)", code="sensor", device=self.device)
                 dropped += len(got)
                 last = time.monotonic()
-        self.resync()
 
     def check_timing(self) -> None:
         """Sample as the loop does (one trigger, frame_timeout_s) until one good frame,

@@ -203,19 +203,26 @@ def test_sensor_silence_is_a_sensor_fault_and_control_port_works(emu, axis):
         ctl.close()
 
 
+def beam_faulted_axis(emu):
+    """A configured hw axis, enabled and put in fault by a beam loss whose cause is gone
+    again: reset() then depends on the interferometer's answers only."""
+    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
+    ax.configure(PERIOD_S)
+    ax.enable()
+    run_ticks(ax, 0.0, 3)
+    emu.command("beam_lost 1")
+    run_ticks(ax, 0.0, 3)
+    assert ax.state == FAULT and ax.fault_code == FAULT_BEAM
+    emu.command("beam_lost 0")
+    return ax
+
+
 def test_a_board_slower_than_the_loops_frame_timeout_is_refused_at_reset_and_configure(emu):
     """The start-up requests wait startup_timeout_s (2 s here), the loop frame_timeout_s
     (50 ms here): a board that answers in 80 ms passes the first and faults every tick.
     reset and configure sample as the loop does and refuse it, naming the timeout."""
-    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
-    ax.configure(PERIOD_S)
+    ax = beam_faulted_axis(emu)
     try:
-        ax.enable()
-        run_ticks(ax, 0.0, 3)
-        emu.command("beam_lost 1")
-        run_ticks(ax, 0.0, 3)
-        assert ax.state == FAULT and ax.fault_code == FAULT_BEAM
-        emu.command("beam_lost 0")
         emu.command("sensor_delay_s 0.08")
         assert ax.reset() is False and ax.state == FAULT
         assert "frame_timeout_s = 50000 us" in ax.fault_detail and "interferometer" in ax.fault_detail
@@ -238,15 +245,8 @@ def test_reset_is_not_fooled_by_the_answers_to_the_loops_earlier_triggers(emu):
     (one per trigger of the faulted loop, inside the 50 ms timeout), they passed the check, and
     the loop then closed on 0.3 s old positions (a review drove the emulated table into
     its end stop that way). reset waits for the line to go quiet first."""
-    ax = make_hw_axis(hw_section(emu.pty_path, emu.can_port))
-    ax.configure(PERIOD_S)
+    ax = beam_faulted_axis(emu)
     try:
-        ax.enable()
-        run_ticks(ax, 0.0, 3)
-        emu.command("beam_lost 1")
-        run_ticks(ax, 0.0, 3)
-        assert ax.state == FAULT
-        emu.command("beam_lost 0")
         emu.command("sensor_delay_s 0.3")
         for _ in range(3):                           # before the fix: accepted 4 times in 5
             run_ticks(ax, 0.0, 40, dt_s=400e-6)      # the faulted loop's triggers (each waits up to 50 ms)

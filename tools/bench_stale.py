@@ -17,8 +17,8 @@ pulse, against K from the full record.
 from __future__ import annotations
 
 import argparse
+import io
 import timeit
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -41,12 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _service(ff: bool) -> Service:
-    text = (ROOT / "config" / "sim.toml").read_text()
-    data = tomllib.loads(text)
-    data.setdefault("loop", {})["feedforward"] = ff
-    cfg = deploy_config.from_mapping(data, str(ROOT / "config" / "sim.toml"), str(ROOT / "config"))
-    import io
-    return Service(cfg, clock=VirtualClock(), log=logs.logger_to(io.StringIO()))
+    """config/sim.toml's service under the virtual clock, the feedforward on or off."""
+    svc = Service(deploy_config.load(str(ROOT / "config" / "sim.toml")), clock=VirtualClock(),
+                  log=logs.logger_to(io.StringIO()))
+    svc.loop.set_feedforward(svc.loop.feedforward, ff)
+    return svc
 
 
 def _cmd(svc: Service, cmd: str, **args) -> dict:

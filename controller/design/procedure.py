@@ -85,11 +85,17 @@ class Identified:
     x_stop_m: float
 
 
+def _savgol_window(dt_s: float, window_s: float = 0.01) -> int:
+    """smooth_derivatives' velocity window in samples (odd, at least 7); its
+    acceleration window is 2 w + 1, w either side of a sample."""
+    return max(7, int(round(window_s / dt_s)) | 1)
+
+
 def smooth_derivatives(t_s: np.ndarray, x_m: np.ndarray, window_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration by Savitzky-Golay differentiation of the quantised
     position (cubic, window ~window_s)."""
     dt = float(t_s[1] - t_s[0])
-    w = max(7, int(round(window_s / dt)) | 1)
+    w = _savgol_window(dt, window_s)
     v = savgol_filter(x_m, w, 3, deriv=1, delta=dt)
     a = savgol_filter(x_m, 2 * w + 1, 3, deriv=2, delta=dt)
     return v, a
@@ -133,9 +139,8 @@ def identify(t_s: np.ndarray, x_m: np.ndarray, i_applied_a: np.ndarray, *, guard
     if measured is not None:
         # K rests on the few samples of the pulse away from its switches (16 of 2718 in
         # the committed sim design's record): a gap near them leaves none to fit K on
-        dt = float(t_s[1] - t_s[0])
         pulse = int(np.count_nonzero(ok & (i_applied_a != 0.0)))
-        ok &= ~near_unmeasured(measured, max(7, int(round(0.01 / dt)) | 1))   # smooth_derivatives' a window
+        ok &= ~near_unmeasured(measured, _savgol_window(float(t_s[1] - t_s[0])))   # the acceleration's reach
         left = int(np.count_nonzero(ok & (i_applied_a != 0.0)))
         if left < max(5, pulse // 2):
             raise DesignError(f"the open-loop record's pulse was not measured throughout: {pulse - left} of the "

@@ -112,7 +112,8 @@ class ControlLoop:
         return ff is not None and ff.enabled
 
     def _seen(self, xr_m: float, x_m: float, feedback_a: float) -> None:
-        """The law stepped on (xr, x) (or is not running): the start of any later gap."""
+        """The law stepped on (xr, x), or starts there (enable, disable, a law switch:
+        the only ways into the active state): the start of any later gap."""
         self._unseen = 0
         self._xr_seen_m = xr_m
         self._x_seen_m = x_m
@@ -165,8 +166,7 @@ class ControlLoop:
                     self._jump_since_m += ref.jump_m
                     i = self._feedback_a + law.ff_a
                     if 0 < self.max_blind_periods < self._unseen:
-                        sup.trip(FAULT_SENSOR, _D_BLIND)
-                        i = 0.0
+                        sup.trip(FAULT_SENSOR, _D_BLIND)       # sup.check() below then writes 0 A
                 else:
                     missed = skipped + self._unseen
                     if missed > 0:                   # advance the law over the periods it did not see
@@ -174,8 +174,6 @@ class ControlLoop:
                                      missed, self.current_a)
                     i = law.step(xr, x)
                     self._seen(xr, x, i - law.ff_a)
-            else:
-                self._seen(xr, x, 0.0)
             i = sup.check(xr, x, i)
             try:
                 axis.write(i)
