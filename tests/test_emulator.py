@@ -488,7 +488,9 @@ def test_nctf_drive_reset_clears_a_latched_fault_once_its_cause_is_gone(emu):
 
     cfg = hw_config(hw_section(emu.pty_path, emu.can_port)).amplifier
     assert emu.command("amp_fault 8976") == "ok"                  # 0x2310 over-current, cause persists
-    time.sleep(0.05)
+    end = time.monotonic() + 2.0                                    # through 'fault reaction active' (the
+    while emu.status()["drive_state"] != "fault" and time.monotonic() < end:   # emulator thread shares the GIL)
+        time.sleep(0.01)
     assert emu.status()["drive_state"] == "fault"
     amp = Amplifier(cfg)
     with pytest.raises(HalError) as ei:
