@@ -118,6 +118,9 @@ class Amplifier:
         self._deadline_s = cfg.tpdo_deadline_s
         self._accept_late = cfg.tpdo_accept_late
         self._tolerance = cfg.tpdo_miss_tolerance
+        tol = cfg.tpdo_miss_tolerance      # the fault's detail, formatted here (the tick only picks it)
+        self._miss_detail = (f"{D_NO_TPDO} ({tol + 1} in a row; [hw.amplifier] tpdo_miss_tolerance = {tol})" if tol
+                             else f"{D_NO_TPDO} ([hw.amplifier] tpdo_miss_tolerance = 0: none tolerated)")
         self._limit_a = cfg.current_limit_a
         self._hb_max_age_s = cfg.heartbeat_max_age_s
         self._warnings = frozenset(cfg.emcy_warnings)
@@ -617,7 +620,7 @@ class Amplifier:
         self._misses += 1
         self.missed_tpdo += 1
         if self._misses > self._tolerance and not self._fault_detail:
-            self._fault_detail = D_NO_TPDO
+            self._fault_detail = self._miss_detail
 
     def finish(self) -> int:
         """Tick, second half (after poll() until tpdo_done or the deadline)."""

@@ -74,6 +74,12 @@ class Interferometer:
         self._timeout_s = cfg.frame_timeout_s
         self.fionread = cfg.tty_wait == "fionread"   # how the tick waits (POLL_S says why)
         self._tolerance = cfg.bad_frame_tolerance
+        # the fault's detail once the tolerance is used up: the count and the config key
+        # named, formatted here so that the tick only picks one
+        tol = cfg.bad_frame_tolerance
+        why = (f"the last of {tol + 1} bad frames in a row; [hw.interferometer] bad_frame_tolerance = {tol}"
+               if tol else "[hw.interferometer] bad_frame_tolerance = 0: none tolerated")
+        self._over_detail = tuple(None if d is None else f"{d} ({why})" for d in _BAD_DETAIL)
         self._expected = -1      # seq of the next trigger's answer (-1: accept any, after a resync)
         self._consecutive_bad = 0
         self._this_seq = -1
@@ -452,8 +458,9 @@ class Interferometer:
             return FAULT_NONE
         self.bad_frames += 1
         self._consecutive_bad += 1
-        self.detail = _BAD_DETAIL[err]
         if self._consecutive_bad > self._tolerance:
+            self.detail = self._over_detail[err]
             return FAULT_SENSOR
+        self.detail = _BAD_DETAIL[err]
         self.stale = True                  # tolerated: position_m is the last good one
         return FAULT_NONE

@@ -441,7 +441,8 @@ def test_missing_tpdo1_is_a_fault(drive_factory):
     try:
         amp.enable_sequence()
         codes = [amp.exchange(f.CW_ENABLE_OPERATION, 1.0) for _ in range(4)]
-        assert codes[-1] == FAULT_ACTUATOR and "TPDO1" in amp.detail
+        assert codes[-1] == FAULT_ACTUATOR and "TPDO1 missing" in amp.detail
+        assert f"tpdo_miss_tolerance = {amp.cfg.tpdo_miss_tolerance}" in amp.detail   # names the key that allowed them
         n = len(drive.rpdos)
         for _ in range(3):
             amp.exchange(f.CW_ENABLE_OPERATION, 1.0)

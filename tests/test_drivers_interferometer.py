@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 from drivers.config import InterferometerConfig
 from drivers.interferometer import Interferometer
 from drivers.interferometer_framing import (
-    FRAME_LEN, ST_BEAM_OK, ST_GLITCH, FrameParser, crc8, decode_count, encode_position,
+    ST_BEAM_OK, ST_GLITCH, FrameParser, crc8, decode_count, encode_position,
 )
 from hal.errors import FAULT_BEAM, FAULT_NONE, FAULT_SENSOR, HalError
 
@@ -217,7 +217,7 @@ def test_bad_frame_is_a_sensor_fault_and_keeps_the_last_good_position(board_fact
     try:
         assert ifm.sample() == FAULT_NONE
         assert ifm.sample() == FAULT_SENSOR
-        assert detail in ifm.detail
+        assert detail in ifm.detail and "bad_frame_tolerance = 0: none tolerated" in ifm.detail
         assert ifm.position_m == pytest.approx(400 * M_PER_COUNT)   # never the bad frame's value
     finally:
         ifm.close()
@@ -247,6 +247,9 @@ def test_tolerance_of_one_bad_frame_but_not_two_in_a_row(board_factory):
         assert ifm.sample() == FAULT_NONE and ifm.stale   # one bad again: tolerated
         assert ifm.sample() == FAULT_SENSOR        # second in a row: fault
         assert ifm.bad_frames == 3
+        # the fault names what happened, how many, and the config key that allowed them
+        assert ifm.detail == ("interferometer: no frame within the timeout (the last of 2 bad frames in a row; "
+                              "[hw.interferometer] bad_frame_tolerance = 1)")
     finally:
         ifm.close()
 
