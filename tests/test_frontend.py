@@ -17,9 +17,9 @@ import pytest
 import zmq
 
 try:
-    from tests.test_service_subprocess import Server, request
+    from tests.test_service_subprocess import Server
 except ImportError:  # pragma: no cover
-    from test_service_subprocess import Server, request
+    from test_service_subprocess import Server
 
 from controller.service.client import Client, ServiceError
 from controller.service import protocol as P

@@ -14,7 +14,7 @@ import pytest
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT
 from controller.service import protocol as P
 from hal.errors import FAULT_INTERNAL
-from hal.interfaces import ACTIVE, FAULT
+from hal.interfaces import ACTIVE
 
 try:
     from tests.service_fixtures import Harness

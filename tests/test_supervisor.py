@@ -8,12 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN
 from controller.rt.clock import VirtualClock
 from controller.service import protocol as P
-from hal.errors import FAULT_BEAM, FAULT_NAMES, FAULT_SENSOR
+from hal.errors import FAULT_BEAM, FAULT_NAMES
 from hal.interfaces import ACTIVE
 
 try:
