@@ -68,6 +68,7 @@ class SimAxis(Axis):
         if t_after > 0.0:
             stage.advance(t_after)
         if self._inj_code != FAULT_NONE:
+            self.stale = False               # a fault, not a tolerated bad frame (as the hw driver)
             self.set_fault(self._inj_code, self._inj_detail)
             return self._last_good_m
         if self._drop > 0:

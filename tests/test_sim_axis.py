@@ -105,6 +105,17 @@ def test_injected_beam_fault_latches_until_cleared() -> None:
     assert ax.state == ACTIVE
 
 
+def test_a_fault_during_dropped_frames_is_a_fault_not_a_stale_position() -> None:
+    ax = active_axis()
+    ax.read()
+    ax.drop_frames(5)
+    ax.read()
+    assert ax.stale and ax.state == ACTIVE            # tolerated: the last good position, marked
+    ax.inject_fault(FAULT_BEAM, "beam lost")
+    ax.read()
+    assert ax.state == FAULT and not ax.stale         # as the hw driver: a fault clears the mark
+
+
 def test_configure_rejects_bad_period() -> None:
     with pytest.raises(HalError):
         make_sim_axis({}).configure(0.0)
