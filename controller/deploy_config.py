@@ -177,9 +177,10 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
     if lim.current_clamp_a > out.stage.current_limit_a:
         raise ConfigError(f"{where} [limits]: key 'current_clamp_a' = {lim.current_clamp_a} exceeds "
                           f"[stage] current_limit_a = {out.stage.current_limit_a}")
-    if lim.soft_travel_m >= out.stage.travel_limit_m:
-        raise ConfigError(f"{where} [limits]: key 'soft_travel_m' = {lim.soft_travel_m} must lie inside "
-                          f"the travel range +-{out.stage.travel_limit_m}")
+    if lim.soft_travel_m + lim.travel_margin_m >= out.stage.travel_limit_m:
+        raise ConfigError(f"{where} [limits]: keys 'soft_travel_m' + 'travel_margin_m' = {lim.soft_travel_m} + "
+                          f"{lim.travel_margin_m} m (where the travel fault trips) must lie inside the travel "
+                          f"range +-{out.stage.travel_limit_m} m")
     if out.rt.spin_s >= out.loop.period_s:
         raise ConfigError(f"{where} [rt]: key 'spin_s' = {out.rt.spin_s} must be below [loop] period_s")
     au = out.auth

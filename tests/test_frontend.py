@@ -284,3 +284,19 @@ def test_a_100k_point_trajectory_over_the_wire_is_played_and_refused_when_inacti
             assert c.status()["trajectory"] == "buffered"
     finally:
         assert srv.stop() == 0
+
+
+def test_an_estop_is_served_before_the_requests_that_came_with_it():
+    """The front-end takes what one poll found as a batch: an estop in it goes first (a
+    100k-point trajectory before it would hold it for its spline), the rest in order."""
+    from controller.service.frontend import FrontEnd
+    fe = object.__new__(FrontEnd)                       # only handle_batch's own logic
+    served = []
+    fe.handle = lambda frames, now_s: served.append(msgpack.unpackb(frames[-1].bytes)["id"])
+    pts = np.linspace(0.0, 1e-3, 100_000)
+    reqs = [{"cmd": "trajectory", "id": "traj", "args": {"points": pts.tobytes(), "dt": 1e-3}},
+            {"cmd": "status", "id": "st"}, {"cmd": "estop", "id": "stop"}, {"cmd": "ping", "id": "p"},
+            {"cmd": "estop", "id": "stop2"}]
+    batch = [[zmq.Frame(b"client"), zmq.Frame(msgpack.packb(r))] for r in reqs]
+    fe.handle_batch(batch, 0.0)
+    assert served == ["stop", "stop2", "traj", "st", "p"]

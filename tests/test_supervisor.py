@@ -5,9 +5,11 @@ cause is in status and in the log."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT, FLAG_OVERRUN
 from controller.rt.clock import VirtualClock
@@ -73,6 +75,8 @@ def test_following_error_fault():
     h.svc.axis.stage.position_m += 0.2e-3     # the table is pushed away from the held reference
     tr = tick_until_fault(h)
     assert abs(tr["xr"][-1] - tr["x"][-1]) > 0.1e-3 and tr["flags"][-2] & FLAG_ACTIVE
+    detail = h.cmd("status")["result"]["fault_detail"]
+    assert detail.startswith("following error limit: |xr - x| = 0.2") and "following_error_m 0.1 mm" in detail, detail
     stays_latched_until_reset(h, "following_error")
 
 
@@ -87,6 +91,8 @@ def test_current_fault_and_clamp():
     # tripped after exactly 20 consecutive ticks above 1.5 A (the 20th is the fault tick)
     above = np.abs(i[:-1]) > 1.5
     assert above[-19:].all() and not above[-20]
+    detail = h.cmd("status")["result"]["fault_detail"]
+    assert "current_fault_a 1.5 A for current_fault_ticks = 20 ticks" in detail, detail
     stays_latched_until_reset(h, "current")
 
 
@@ -99,17 +105,43 @@ def test_clamp_without_fault():
 
 
 def test_travel_fault_and_reset_refused_outside():
-    h = started(limits={"soft_travel_m": 1e-3})
+    h = started(limits={"soft_travel_m": 1e-3, "travel_margin_m": 0.3e-3})
     h.ticks(10)
     stage = h.svc.axis.stage
-    stage.position_m = 1.2e-3          # the table is pushed beyond the soft limit
+    stage.position_m = 1.2e-3          # beyond the soft limit, inside its margin: an overshoot, no fault
+    h.ticks(5)
+    assert h.svc.state == "active"
+    stage.position_m = 1.6e-3          # the table is pushed beyond soft limit + margin (and held there)
+    stage.velocity_m_per_s = 0.0
     tr = tick_until_fault(h)
-    assert tr["x"][-1] > 1e-3
+    assert tr["x"][-1] > 1.3e-3
+    detail = h.cmd("status")["result"]["fault_detail"]    # the numbers and the keys
+    m = re.match(r"soft travel limit: x = ([0-9.]+) mm beyond \+-1\.3 mm", detail)
+    assert m and float(m.group(1)) == pytest.approx(tr["x"][-1] * 1e3, abs=1e-6), detail
+    assert "soft_travel_m 1 mm + travel_margin_m 0.3 mm" in detail, detail
 
     def back_inside():
         stage.position_m = 0.0
         h.ticks(2)
     stays_latched_until_reset(h, "travel", fix=back_inside)
+
+
+def test_a_move_to_the_soft_travel_limit_is_executable():
+    """Accepted means executable: `move` may go to soft_travel_m, and the few nm (um
+    without the feedforward) it overshoots there are not a travel fault."""
+    h = started(limits={"soft_travel_m": 2e-3})
+    for ff in (True, False):
+        assert h.cmd("controller", name="ar-cm", feedforward=ff)["ok"]
+        assert h.cmd("move", target=2e-3, v_max=0.01, a_max=0.5)["ok"]
+        h.ticks(4000)                                  # 0.7 s of motion, then settling
+        assert h.svc.state == "active", h.cmd("status")["result"]["fault_detail"]
+        x = h.trace()["x"]
+        assert x.max() > 2e-3 and abs(x[-1] - 2e-3) < 1e-6   # it did overshoot, and it arrived
+        assert h.cmd("move", target=0.0, v_max=0.01, a_max=0.5)["ok"]
+        h.ticks(4000)
+    # and beyond the limit is still refused up front
+    r = h.cmd("move", target=2.01e-3, v_max=0.01, a_max=0.5)
+    assert r["error"]["code"] == P.OUT_OF_RANGE and "'target'" in r["error"]["message"]
 
 
 def test_sensor_fault():
@@ -154,6 +186,8 @@ def test_overrun_fault_with_a_virtual_clock():
     clock.add_lateness(clock._waits + 5, 1.0e-3)                           # the 4th within 1 s
     tr = tick_until_fault(h, 20)
     assert tr["flags"][-1] & FLAG_OVERRUN
+    detail = h.cmd("status")["result"]["fault_detail"]
+    assert detail.startswith("too many deadline overruns: 4 within 1 s") and "overrun_fault_count = 3" in detail, detail
     stays_latched_until_reset(h, "overrun")
 
 

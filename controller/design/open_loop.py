@@ -74,8 +74,10 @@ def experiment_limits(limits: Limits, travel_limit_m: float) -> Limits:
     """The deployment's limits for an open-loop pulse: soft travel (the tighter of the
     deployment's and the design's travel limit) and current clamp/fault as configured;
     the following-error check is disabled (there is no reference to follow: the
-    runner passes xr = x, and the limit is set to infinity so no value can trip it)."""
-    return dataclasses.replace(limits, following_error_m=math.inf,
+    runner passes xr = x, and the limit is set to infinity so no value can trip it), and
+    no travel margin (it is for a closed-loop overshoot at a commanded limit: an open-loop
+    pulse has no target, the soft travel is where it must stop)."""
+    return dataclasses.replace(limits, following_error_m=math.inf, travel_margin_m=0.0,
                                soft_travel_m=min(limits.soft_travel_m, travel_limit_m))
 
 

@@ -21,7 +21,9 @@ from hal.interfaces import ACTIVE, Axis
 
 @dataclass(frozen=True)
 class Limits:
-    soft_travel_m: float = field(default=20e-3, metadata=rng(0.0, 22e-3, "|x| beyond this is a fault (inside the +-22 mm range)"))
+    soft_travel_m: float = field(default=20e-3, metadata=rng(0.0, 22e-3, "commands may reach |x| = this (inside the +-22 mm range)"))
+    travel_margin_m: float = field(default=0.5e-3, metadata=rng(0.0, 2e-3, "|x| beyond soft_travel_m + this is a "
+                                                                           "fault: an overshoot at the limit is not"))
     current_clamp_a: float = field(default=6.0, metadata=rng(0.0, 6.0, "current command is clamped to +-this"))
     current_fault_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "a law output beyond +-this ..."))
     current_fault_ticks: int = field(default=2500, metadata=rng(1, 10**9, "... for this many consecutive ticks is a fault"))
@@ -52,12 +54,16 @@ class Supervisor:
         self._ovr_times = [-1e300] * (self.overrun_fault_count + 1)
         self._ovr_j = 0
         self.overruns = 0            # overruns noted in total
+        self.fault_x_m = 0.0         # at the trip: position, reference, law output (describe())
+        self.fault_xr_m = 0.0
+        self.fault_i_a = 0.0
 
     def trip(self, code: int, detail: str) -> None:
         """Latch a fault and make the axis safe (tick-safe): current zero, output off."""
         if self.fault_code == FAULT_NONE:
             self.fault_code = code
             self.fault_detail = detail
+            self.fault_x_m = self.x_m          # what describe() reports (floats only: tick-safe)
         self.axis.disable()
         self.axis.set_fault(code, detail)
 
@@ -108,17 +114,22 @@ class Supervisor:
         if self.fault_code != FAULT_NONE or axis.state != ACTIVE:
             return 0.0
         lim = self.limits
-        if x_m > lim.soft_travel_m or x_m < -lim.soft_travel_m:
+        trip_m = lim.soft_travel_m + lim.travel_margin_m
+        if x_m > trip_m or x_m < -trip_m:
             self.trip(FAULT_TRAVEL, _D_TRAVEL)
+            self.fault_xr_m = xr_m
             return 0.0
         e = xr_m - x_m
         if e > lim.following_error_m or e < -lim.following_error_m:
             self.trip(FAULT_FOLLOWING, _D_FOLLOWING)
+            self.fault_xr_m = xr_m
             return 0.0
         if current_a > lim.current_fault_a or current_a < -lim.current_fault_a:
             self._sat_ticks += 1
             if self._sat_ticks >= lim.current_fault_ticks:
                 self.trip(FAULT_CURRENT, _D_CURRENT)
+                self.fault_xr_m = xr_m
+                self.fault_i_a = current_a
                 return 0.0
         else:
             self._sat_ticks = 0
@@ -132,12 +143,37 @@ class Supervisor:
             return 0.0
         return current_a
 
+    def describe(self) -> str:
+        """The latched fault's detail with its numbers: what was measured against which
+        limit (config key named). Not tick-safe: the service calls it after the tick
+        that tripped (the tick itself sets only a constant text and floats)."""
+        lim, code = self.limits, self.fault_code
+        x_mm, xr_mm = self.fault_x_m * 1e3, self.fault_xr_m * 1e3
+        if code == FAULT_TRAVEL and self.fault_detail is _D_TRAVEL:
+            return (f"{_D_TRAVEL}: x = {x_mm:.6f} mm beyond +-{(lim.soft_travel_m + lim.travel_margin_m) * 1e3:g} mm "
+                    f"([limits] soft_travel_m {lim.soft_travel_m * 1e3:g} mm + travel_margin_m "
+                    f"{lim.travel_margin_m * 1e3:g} mm); xr = {xr_mm:.6f} mm")
+        if code == FAULT_FOLLOWING and self.fault_detail is _D_FOLLOWING:
+            return (f"{_D_FOLLOWING}: |xr - x| = {abs(xr_mm - x_mm):.4f} mm > [limits] following_error_m "
+                    f"{lim.following_error_m * 1e3:g} mm (x = {x_mm:.6f} mm, xr = {xr_mm:.6f} mm)")
+        if code == FAULT_CURRENT and self.fault_detail is _D_CURRENT:
+            return (f"{_D_CURRENT}: the law asked for {self.fault_i_a:.3f} A, beyond [limits] current_fault_a "
+                    f"{lim.current_fault_a:g} A for current_fault_ticks = {lim.current_fault_ticks} ticks in a row "
+                    f"(x = {x_mm:.6f} mm, xr = {xr_mm:.6f} mm)")
+        if code == FAULT_OVERRUN and self.fault_detail is _D_OVERRUN:
+            return (f"{_D_OVERRUN}: {self.overrun_fault_count + 1} within {self.overrun_window_s:g} s "
+                    f"([rt] overrun_fault_count = {self.overrun_fault_count}, overrun_window_s = "
+                    f"{self.overrun_window_s:g}); {self.overruns} since start")
+        return self.fault_detail
+
     def cause_persists(self) -> str:
         """Why reset() would refuse now ("" if it would not). Not tick-safe."""
         if self.fault_code == FAULT_TRAVEL:
-            s = self.limits.soft_travel_m
+            lim = self.limits
+            s = lim.soft_travel_m + lim.travel_margin_m
             if self.x_m > s or self.x_m < -s:
-                return f"position {self.x_m:.6g} m is still outside the soft travel limit +-{s} m"
+                return (f"position {self.x_m:.6g} m is still outside the soft travel limit +-{s:.6g} m "
+                        f"(soft_travel_m + travel_margin_m)")
         return ""
 
     def reset(self) -> bool:

@@ -192,6 +192,7 @@ class Service:
         if st[1] != FAULT_NONE and old[1] == FAULT_NONE:
             # a fault tripped in the tick: the reference stops where the stage is
             self.reference.hold(self.loop.x_m)
+            sup.fault_detail = sup.describe()       # the tick's constant text, now with its numbers
             name = FAULT_NAMES.get(st[1], str(st[1]))
             err = self.loop.error
             if err is not None:

@@ -164,6 +164,13 @@ class FrontEnd:
             return f"more than {self.z.client_rate_hz:g} requests/s (burst {self.z.client_burst}) from this client"
         return ""
 
+    def handle_batch(self, batch: list[list[Any]], now_s: float) -> None:
+        """The requests one poll found. An estop is served before whatever came in with
+        it (a trajectory's spline can take tens of ms); the rest keep their order."""
+        batch.sort(key=_not_estop)                      # stable
+        for frames in batch:
+            self.handle(frames, now_s)
+
     def handle(self, frames: list[Any], now_s: float) -> None:
         """One request from the ROUTER (frames received with copy=False: the last one
         carries the ZAP User-Id and the peer address)."""
@@ -430,12 +437,13 @@ class FrontEnd:
                         break
                     self.from_core(frames, now)
             if self.cmd in events:
+                batch = []
                 for _ in range(100):
                     try:
-                        frames = self.cmd.recv_multipart(zmq.NOBLOCK, copy=False)
+                        batch.append(self.cmd.recv_multipart(zmq.NOBLOCK, copy=False))
                     except zmq.Again:
                         break
-                    self.handle(frames, now)
+                self.handle_batch(batch, now)
             if self.pub in events:
                 for _ in range(1000):
                     try:
@@ -499,6 +507,20 @@ class FrontEnd:
         self.ctx.term()
 
 
+def _not_estop(frames: list[Any]) -> bool:
+    """Sort key: False for an estop request (its payload is the last frame)."""
+    last = frames[-1]
+    return not P.is_estop(last.bytes if isinstance(last, zmq.Frame) else last)
+
+
+def warm_up() -> None:
+    """Import and run once, before serving, what a first request would otherwise pay
+    for while every client waits: the trajectory spline imports scipy.interpolate
+    (0.3-3 s on this VM, 28 s seen under load) and its first call costs as much again."""
+    import numpy as np
+    spline_coefficients(np.zeros(4))
+
+
 def _bind(sock: zmq.Socket, endpoint: str, timeout_s: float = 2.0) -> None:
     """bind, retrying EADDRINUSE for a while (a rebind right after close: the I/O thread
     releases the port asynchronously)."""
@@ -547,6 +569,7 @@ def main(argv: list[str] | None = None) -> int:
             os.sched_setaffinity(0, {cfg.rt.frontend_cpu})
         except OSError as exc:
             log.warning("frontend_pin_failed", cpu=cfg.rt.frontend_cpu, error=str(exc))
+    warm_up()
     try:
         fe = FrontEnd(cfg, args.runtime_dir, log, stream)
     except zmq.ZMQError as exc:
