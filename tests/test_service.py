@@ -253,6 +253,7 @@ class RaisingLaw:
     """A law that breaks at its 30th step (an exception in the tick)."""
     name = "ar-cm"
     u_p1 = u_p2 = integral = 0.0
+    at_limit = False
 
     def __init__(self):
         self.n = 0

@@ -89,15 +89,48 @@ def test_current_fault_and_clamp():
     i = tr["i"]
     assert np.max(np.abs(i)) <= 2.0 and np.max(np.abs(i)) == 2.0    # clamped at 2 A, not the 6 A amplifier
     # tripped after exactly 20 consecutive ticks above 1.5 A (the 20th is the fault tick)
-    above = np.abs(i[:-1]) > 1.5
+    above = np.abs(i[:-1]) >= 1.5
     assert above[-19:].all() and not above[-20]
     detail = h.cmd("status")["result"]["fault_detail"]
     assert "current_fault_a 1.5 A for current_fault_ticks = 20 ticks" in detail, detail
     stays_latched_until_reset(h, "current")
 
 
+def test_a_law_saturated_at_the_clamp_trips_the_current_fault():
+    """The shipped configs put current_fault_a at current_clamp_a (6 A), and the laws
+    clamp their output there: a stage that cannot move (blocked, or the amplifier's
+    scaling wrong) saturates the law, and that must trip within current_fault_ticks,
+    not hold 6 A for ever (a review found it held 57 s)."""
+    h = started(limits={"current_clamp_a": 2.0, "current_fault_a": 2.0, "current_fault_ticks": 500})
+    stage = h.svc.axis.stage
+    assert h.cmd("step", target=1e-3)["ok"]
+    for _ in range(3000):                               # the table held where it is: blocked
+        stage.position_m = 0.0
+        stage.velocity_m_per_s = 0.0
+        h.ticks(1)
+        if h.svc.state == "fault":
+            break
+    st = h.cmd("status")["result"]
+    assert st["fault"] == "current" and st["i"] == 0.0, st
+    i = h.trace()["i"]
+    assert np.max(np.abs(i)) <= 2.0 and np.sum(np.abs(i) > 1.98) >= 499     # held at the limit, then tripped
+    assert "current_fault_ticks = 500" in st["fault_detail"]
+
+
+def test_a_current_fault_level_above_the_clamp_is_refused(tmp_path):
+    from controller import deploy_config
+    from hal.errors import ConfigError
+    text = (Path(__file__).resolve().parents[1] / "config" / "sim.toml").read_text()
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text(text.replace("current_fault_a = 6.0", "current_fault_a = 6.5").replace(
+        "current_clamp_a = 6.0", "current_clamp_a = 5.0"))
+    with pytest.raises(ConfigError, match="'current_fault_a' = 6.5 exceeds 'current_clamp_a' = 5.0.*never trip"):
+        deploy_config.load(cfg)
+
+
 def test_clamp_without_fault():
-    h = started(loop={"controller": "pddo-b"}, limits={"current_clamp_a": 1.0, "current_fault_a": 6.0})
+    h = started(loop={"controller": "pddo-b"}, limits={"current_clamp_a": 1.0, "current_fault_a": 1.0,
+                                                       "current_fault_ticks": 10**6})
     h.cmd("step", target=1e-3)
     h.ticks(500)
     i = h.trace()["i"]

@@ -38,6 +38,7 @@ class Law(ABC):
         self.integral = 0.0
         self.ff_a = 0.0
         self.ff_dist_a = 0.0
+        self.at_limit = False        # the last step() held its output at +-current_limit_a (the supervisor counts it)
 
     @abstractmethod
     def reset(self, xr_m: float, x_m: float) -> None:

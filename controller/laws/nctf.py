@@ -80,12 +80,16 @@ class NctfLaw(Law):
         lim = self.current_limit_a
         if (i > lim and up > 0.0) or (i < -lim and up < 0.0):
             i = kp_up + integral                 # saturating: hold the integral
+            self.at_limit = True                 # (the output then sits just inside the limit)
         else:
             integral = trial
+            self.at_limit = False
         if i > lim:
             i = lim
+            self.at_limit = True
         elif i < -lim:
             i = -lim
+            self.at_limit = True
         self.integral = integral
         self.u_p1 = up1
         self.u_p2 = up2

@@ -106,8 +106,12 @@ class PddoLaw(Law):
         lim = self.current_limit_a
         if i > lim:
             i = lim
+            self.at_limit = True
         elif i < -lim:
             i = -lim
+            self.at_limit = True
+        else:
+            self.at_limit = False
         self._i_prev = i
         self._ffd_prev = self.ff_dist_a
         self.u_p1 = i_pd

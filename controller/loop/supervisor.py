@@ -25,7 +25,8 @@ class Limits:
     travel_margin_m: float = field(default=0.5e-3, metadata=rng(0.0, 2e-3, "|x| beyond soft_travel_m + this is a "
                                                                            "fault: an overshoot at the limit is not"))
     current_clamp_a: float = field(default=6.0, metadata=rng(0.0, 6.0, "current command is clamped to +-this"))
-    current_fault_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "a law output beyond +-this ..."))
+    current_fault_a: float = field(default=6.0, metadata=rng(0.0, 100.0, "a law output at or beyond +-this "
+                                                                         "(at most current_clamp_a), or held at the clamp, ..."))
     current_fault_ticks: int = field(default=2500, metadata=rng(1, 10**9, "... for this many consecutive ticks is a fault"))
     following_error_m: float = field(default=5e-3, metadata=rng(0.0, 1.0, "|xr - x| beyond this is a fault"))
 
@@ -101,8 +102,9 @@ class Supervisor:
         if t_s - times[j] <= self.overrun_window_s and self.overrun_fault:
             self.trip(FAULT_OVERRUN, _D_OVERRUN)
 
-    def check(self, xr_m: float, x_m: float, current_a: float) -> float:
-        """Return the current to write (0.0 when not active or faulted)."""
+    def check(self, xr_m: float, x_m: float, current_a: float, at_limit: bool = False) -> float:
+        """Return the current to write (0.0 when not active or faulted). `at_limit`: the
+        law held its output at its limit this tick (Law.at_limit)."""
         self.x_m = x_m
         axis = self.axis
         if axis.fault_code != FAULT_NONE:
@@ -124,7 +126,10 @@ class Supervisor:
             self.trip(FAULT_FOLLOWING, _D_FOLLOWING)
             self.fault_xr_m = xr_m
             return 0.0
-        if current_a > lim.current_fault_a or current_a < -lim.current_fault_a:
+        # a law held at its limit counts: the laws clamp at current_clamp_a (an NCTF law's
+        # conditional integration holds it just inside), so with the fault level at the
+        # clamp (the default) the output alone never reached it and the fault never tripped
+        if at_limit or current_a >= lim.current_fault_a or current_a <= -lim.current_fault_a:
             self._sat_ticks += 1
             if self._sat_ticks >= lim.current_fault_ticks:
                 self.trip(FAULT_CURRENT, _D_CURRENT)
@@ -157,7 +162,7 @@ class Supervisor:
             return (f"{_D_FOLLOWING}: |xr - x| = {abs(xr_mm - x_mm):.4f} mm > [limits] following_error_m "
                     f"{lim.following_error_m * 1e3:g} mm (x = {x_mm:.6f} mm, xr = {xr_mm:.6f} mm)")
         if code == FAULT_CURRENT and self.fault_detail is _D_CURRENT:
-            return (f"{_D_CURRENT}: the law asked for {self.fault_i_a:.3f} A, beyond [limits] current_fault_a "
+            return (f"{_D_CURRENT}: the law gave {self.fault_i_a:.3f} A, held at its limit or at or beyond [limits] current_fault_a "
                     f"{lim.current_fault_a:g} A for current_fault_ticks = {lim.current_fault_ticks} ticks in a row "
                     f"(x = {x_mm:.6f} mm, xr = {xr_mm:.6f} mm)")
         if code == FAULT_OVERRUN and self.fault_detail is _D_OVERRUN:

@@ -174,7 +174,7 @@ class ControlLoop:
                                      missed, self.current_a)
                     i = law.step(xr, x)
                     self._seen(xr, x, i - law.ff_a)
-            i = sup.check(xr, x, i)
+            i = sup.check(xr, x, i, law.at_limit)
             try:
                 axis.write(i)
             except OSError as exc:
