@@ -328,3 +328,12 @@ def test_after_phase_work_waits_in_a_late_period_at_most_eight_in_a_row():
     rec, B = svc.recorder, svc.batch_ticks
     assert rec.count - c0 == 220 and rec.count - svc.batch_start < B        # every full batch closed
     assert svc.batch_start - s0 == (svc.batches_local - b0) * B             # each of B ticks, none lost
+
+
+def test_the_command_event_shows_the_arguments_as_sent():
+    """docs/protocol.md, evt `command`: lists as `<name>_n`; a trajectory that reached the
+    core in a slot shows `points_n`, not the slot's bookkeeping."""
+    from controller.service.core import _public
+    assert _public({"dt": 1e-3, "slot": 1, "tag": 123456789, "n": 1001}) == {"dt": 1e-3, "points_n": 1001}
+    assert _public({"dt": 1e-3, "points": [0.0, 1e-6, 2e-6]}) == {"dt": 1e-3, "points_n": 3}
+    assert _public({"target": 1e-3}) == {"target": 1e-3}

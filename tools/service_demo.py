@@ -42,18 +42,6 @@ def _start(config: str, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
     raise RuntimeError("nctf serve did not start")
 
 
-def _collect(client: Any, seconds: float) -> tuple[dict[str, np.ndarray], int]:
-    from controller.service.client import concat
-    batches, gaps = [], 0
-    t_end = time.monotonic() + seconds
-    for b in client.subscribe(("tlm",), timeout_s=2.0):
-        batches.append(b)
-        gaps += b.gap
-        if time.monotonic() >= t_end:
-            break
-    return concat(batches), gaps
-
-
 def _timing(tr: dict[str, np.ndarray]) -> dict[str, float]:
     late, comp = tr["late"] * 1e6, tr["compute"] * 1e6
     return {"late_median_us": float(np.median(late)), "late_p99_us": float(np.percentile(late, 99)),
@@ -86,17 +74,19 @@ def run(args: argparse.Namespace) -> int:
             # -- 1 mm step (the paper's positioning experiment) ------------------------------
             target = x0 + 1e-3
             rep = c.step(target)
-            tr, gaps = _collect(c, 2.2)
+            # the records are cut on the loop's own clock (t0 of the reply): on a loaded
+            # machine the telemetry arrives late, never short
+            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 2.2)
             t_step = rep["t0"]
             sm = step_metrics(tr["t"], tr["xr"], tr["x"], t_step, x0, target)
             save(out / "step.npz", tr, gaps, 0, 400e-6, kind="step", t_step=t_step, target=target)
             plot(out / "step.npz", title="1 mm step, AR-CM (nctf serve, sim backend)")
             results["step"] = {**sm, "gaps": gaps, "timing": _timing(tr)}
             # -- 2 mm move, 10 mm/s, 0.5 m/s^2 (issue 14), the deployment's feedforward setting ---
-            c.move_to(x0, 5e-3, 0.05)
-            _collect(c, 1.0)
+            back = c.move_to(x0, 5e-3, 0.05)
+            c.trace(back["t0"], back["t0"] + 1.0)
             rep = c.move_to(x0 + 2e-3, 10e-3, 0.5)
-            tr, gaps = _collect(c, 1.2)
+            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 1.2)
             mm = step_metrics(tr["t"], tr["xr"], tr["x"], rep["t0"], x0, x0 + 2e-3)
             after = tr["t"] >= rep["t0"]
             ff_on = bool(c.status()["feedforward"])
@@ -105,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
             results["move"] = {**mm, "max_err_m": float(np.max(np.abs(tr["e"][after]))), "feedforward": ff_on,
                                "gaps": gaps, "timing": _timing(tr)}
             # -- 1 mm / 0.5 Hz sine (the tracking experiment) --------------------------------
-            c.move_to(x0, 5e-3, 0.05)
-            _collect(c, 1.0)
+            back = c.move_to(x0, 5e-3, 0.05)
+            c.trace(back["t0"], back["t0"] + 1.0)
             rep = c.sine(1e-3, 0.5, cycles=3, offset_m=x0)
-            tr, gaps = _collect(c, 6.2)
+            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 6.2)
             qm = sine_metrics(tr["t"], tr["xr"], tr["x"], 0.5, rep["t0"])
             save(out / "sine.npz", tr, gaps, 0, 400e-6, kind="sine", t0=rep["t0"], amplitude=1e-3, frequency=0.5)
             plot(out / "sine.npz", title="1 mm / 0.5 Hz sine, AR-CM (nctf serve, sim backend)")

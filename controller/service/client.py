@@ -169,7 +169,8 @@ class Client:
             left = deadline - time.monotonic()
             if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
                 self._reconnect()
-                raise ServiceTimeout(f"no reply from {self.command_endpoint} within {self.timeout_s} s")
+                raise ServiceTimeout(f"no reply from {self.command_endpoint} within {self.timeout_s} s: the request "
+                                     f"may still be executed (check status), or give the Client a longer timeout_s")
             reply = P.unpack(self.sock.recv())
             # id null: refused before the service could read the id (a large request
             # refused busy, a malformed one); this socket has only this request in flight
@@ -279,38 +280,82 @@ class Client:
     # -- telemetry ----------------------------------------------------------------------------
     def open_subscription(self, topics: tuple[str, ...] = ("tlm",), rcvhwm: int = 10000) -> None:
         """Connect the SUB socket now (so that nothing sent after this is missed once the
-        subscription has propagated; see wait_subscribed)."""
+        subscription has propagated; see wait_subscribed). Called again with other
+        topics, it subscribes them on the same socket (they take a moment to reach the
+        service, as the first ones did)."""
         if self.sub is None:
             s = self.ctx.socket(zmq.SUB)
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.RCVHWM, rcvhwm)
             if self.keys is not None:
                 self.keys.apply(s)
-            for t in topics:
-                s.setsockopt(zmq.SUBSCRIBE, t.encode())
             s.connect(self.telemetry_endpoint)
             self.sub = s
             self._last_seq = {}
+            self._topics: set[str] = set()
+        for t in topics:
+            if t not in self._topics:
+                self.sub.setsockopt(zmq.SUBSCRIBE, t.encode())
+                self._topics.add(t)
 
-    def wait_subscribed(self, timeout_s: float = 5.0) -> bool:
+    def wait_subscribed(self, timeout_s: float = 5.0, topics: tuple[str, ...] = ("tlm",)) -> bool:
         """Block until the first message of a subscribed topic arrives (then the
         subscription is live); it is kept for the next `subscribe()`."""
-        self.open_subscription()
+        self.open_subscription(topics)
         assert self.sub is not None
         if self.sub.poll(int(timeout_s * 1000)):
             self._pending = self.sub.recv_multipart()
             return True
         return False
 
+    def trace(self, t_from_s: float, t_to_s: float, timeout_s: float = 30.0) -> tuple[dict[str, np.ndarray], int]:
+        """The telemetry of loop times [t_from_s, t_to_s] (the service's clock: the `t0`
+        of a motion's reply, tlm's `t`), and the number of tlm messages lost in it (a
+        lost one is a gap in `k`). Reads the subscription until a batch reaches t_to_s;
+        batches wholly before t_from_s (left in the queue from earlier) are dropped.
+        Subscribe before the command (open_subscription or wait_subscribed), or the
+        start is not in the queue: the trace then starts later (see its `t`).
+
+            c.wait_subscribed()
+            rep = c.move_to(2e-3, 0.01, 0.5)
+            tr, lost = c.trace(rep["t0"], rep["t0"] + rep["duration_s"] + 0.5)
+            print(np.abs(tr["e"]).max())
+
+        ServiceTimeout if t_to_s is not reached within timeout_s of wall time."""
+        self.open_subscription(("tlm",))
+        batches: list[Batch] = []
+        gaps = 0
+        deadline = time.monotonic() + timeout_s
+        for b in self.subscribe(("tlm",), timeout_s=max(0.0, deadline - time.monotonic())):
+            if not isinstance(b, Batch):
+                continue
+            if b.t[-1] >= t_from_s:
+                if batches:
+                    gaps += b.gap
+                batches.append(b)
+            if b.t[-1] >= t_to_s:
+                break
+            if time.monotonic() >= deadline:
+                raise ServiceTimeout(f"telemetry did not reach t = {t_to_s:.4f} s within {timeout_s} s "
+                                     f"(last t = {b.t[-1]:.4f} s)")
+        else:
+            raise ServiceTimeout(f"no telemetry within {timeout_s} s while waiting for t = {t_to_s:.4f} s")
+        tr = concat(batches)
+        keep = (tr["t"] >= t_from_s) & (tr["t"] <= t_to_s)
+        return {k: v[keep] for k, v in tr.items()}, gaps
+
     def subscribe(self, topics: tuple[str, ...] = ("tlm",), timeout_s: float | None = None,
                   first_timeout_s: float | None = None) -> Iterator[Batch | Message]:
         """Yield decoded messages: Batch for tlm, Message for evt/sta. Stops after
         `timeout_s` without any message (None: never); `first_timeout_s`, if given, is
         the wait for the first message instead (a subscription takes a moment to reach
-        the service: the first wait may be longer than the gaps of a live stream)."""
+        the service: the first wait may be longer than the gaps of a live stream).
+        Topics not yet subscribed are subscribed now; messages of other topics the
+        socket carries (an earlier open_subscription) are read and not yielded."""
         self.open_subscription(topics)
         assert self.sub is not None
         sub = self.sub
+        wanted = {t.encode() for t in topics}
         wait_s = first_timeout_s if first_timeout_s is not None else timeout_s
         while True:
             frames = getattr(self, "_pending", None)
@@ -320,7 +365,10 @@ class Client:
                     return
                 frames = sub.recv_multipart()
             wait_s = timeout_s
-            yield self._decode(frames)
+            if frames[0] in wanted:               # the socket may carry other topics (open_subscription)
+                yield self._decode(frames)
+            else:
+                self._decode(frames)              # (its seq still counts for that topic's gaps)
 
     def _decode(self, frames: list[bytes]) -> Batch | Message:
         topic = frames[0].decode()

@@ -256,7 +256,7 @@ class Service:
         t_next = (self.loop.k + 1) * self.period_s       # a motion starts on the next tick
         result = self._COMMANDS[req.cmd](self, req.args, t_next)
         self.log.info("command", cmd=req.cmd, id=req.id, **_loggable(req.args))
-        self._event("command", cmd=req.cmd, id=req.id, **_loggable(req.args))
+        self._event("command", cmd=req.cmd, id=req.id, **_public(req.args))
         self._check_state_change()
         return result
 
@@ -710,6 +710,15 @@ class Service:
         log.info("final_state", **final)
         if self.channel is not None:
             self.channel.close()
+
+
+def _public(args: dict[str, Any]) -> dict[str, Any]:
+    """A command's arguments as its `command` event shows them (docs/protocol.md): as
+    the client sent them, lists as `<name>_n`; a trajectory's points reach the core in a
+    slot (slot, tag, n: the front-end's and core's business), so `points_n` = n."""
+    if "slot" in args and "tag" in args:
+        return {**{k: v for k, v in args.items() if k not in ("slot", "tag", "n")}, "points_n": args.get("n")}
+    return _loggable(args)
 
 
 def _loggable(args: dict[str, Any]) -> dict[str, Any]:
