@@ -40,6 +40,14 @@ FLAG_FAULT = 1 << 1
 
 
 # -- per-test configs -------------------------------------------------------------------------------
+
+def starved_of_cpu(st: dict) -> bool:
+    """The sensor faults a starved emulator gives (no device error): frames late beyond
+    the driver's tolerance, or positions missing (stale frames and overruns) for longer
+    than max_stall_s (controller/loop/tick.py)."""
+    return st["fault"] == "sensor" and ("no frame within the timeout" in st["fault_detail"]
+                                        or "no position measurement for longer than max_stall_s" in st["fault_detail"])
+
 def sub_once(pattern: str, repl: str, text: str) -> str:
     out, n = re.subn(pattern, repl, text, count=1, flags=re.M)
     assert n == 1, f"config template changed: {pattern!r} not found"
@@ -264,7 +272,7 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
             wait_for(lambda: col.last_k() >= k_end or c.status()["state"] != "active", 30,
                      "3 s of loop time after the step", poll_s=0.1)
             st = c.status()
-            starved = st["fault"] == "sensor" and "no frame within the timeout" in st["fault_detail"]
+            starved = starved_of_cpu(st)
             if not starved or attempt == 2:
                 break
             assert ctl("set_position 0.0") == "ok"
@@ -325,7 +333,7 @@ def test_step_settles_faults_disable_and_reset_brings_it_back(stack):
             wait_for(lambda: col.last_k() >= k_en + int(0.5 / PERIOD_S) or c.status()["state"] != "active", 10,
                      "0.5 s after re-enabling")
             st = c.status()
-            starved = st["fault"] == "sensor" and "no frame within the timeout" in st["fault_detail"]
+            starved = starved_of_cpu(st)
             if not starved or attempt == 2:
                 break
             time.sleep(0.2)

@@ -176,11 +176,13 @@ def test_a_subscriber_that_does_not_read_loses_only_its_own_messages(tmp_path):
         assert len(batches) == 800
         assert sum(b.gap for b in batches[1:]) == 0      # the healthy subscriber lost nothing
         seqs = []
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end and stuck.poll(200):   # the stuck one reads at last: it sees its gap
+        end = time.monotonic() + 20.0                    # generous: at load 15 what was queued came in over >1 s
+        while time.monotonic() < end and stuck.poll(2000):  # the stuck one reads at last: it sees its gap
             topic, payload = stuck.recv_multipart()
             if topic == b"tlm":
                 seqs.append(P.decode_tlm(payload)["seq"])
+                if len(seqs) > 1 and seqs[-1] - seqs[-2] > 1:
+                    break
         assert len(seqs) > 1 and np.any(np.diff(seqs) > 1), seqs[:20]
         good.close()
     finally:
