@@ -22,8 +22,9 @@ from typing import Any
 from drivers.amplifier import D_BUS, D_LOST, D_STALLED, Amplifier
 from drivers.amplifier import D_CLOSED as D_AMP_CLOSED
 from drivers.config import HwConfig, hw_config
+from drivers.device_lock import amplifier_lock, interferometer_lock
 from drivers.interferometer import D_CLOSED as D_IFM_CLOSED
-from drivers.interferometer import D_EOF, D_IO, Interferometer
+from drivers.interferometer import D_EOF, D_IO, D_RESET, Interferometer
 from drivers import cia402_framing as f
 from hal.errors import FAULT_NONE, HalError
 from hal.interfaces import ACTIVE, UNCONFIGURED, Axis
@@ -49,6 +50,9 @@ class HwAxis(Axis):
         self._can_fd = -1
         self._ifm_lost = False       # its transport went away: reset reopens it
         self._amp_lost = False
+        # one process per device, from configure to close (drivers.device_lock)
+        self._locks = (interferometer_lock(cfg.interferometer, self.interferometer.device),
+                       amplifier_lock(cfg.amplifier, self.amplifier.device))
 
     # -- lifecycle -----------------------------------------------------------------------
     def _configure(self) -> None:
@@ -60,6 +64,8 @@ class HwAxis(Axis):
                 f"leaves nothing of the {self.period_s * 1e6:.0f} us period", code="config", device=self.name)
         ifm, amp = self.interferometer, self.amplifier
         try:
+            for lock in self._locks:             # before a byte goes to either device
+                lock.acquire()
             ifm.open(self.period_s)
             ifm.identify()
             if cfg.interferometer.zero_on_configure:
@@ -71,6 +77,8 @@ class HwAxis(Axis):
         except BaseException:
             amp.close()
             ifm.close()
+            for lock in self._locks:
+                lock.release()
             raise
         self._pending_a = 0.0
         self._ifm_lost = self._amp_lost = False
@@ -156,6 +164,8 @@ class HwAxis(Axis):
             self.amplifier.close()
         finally:
             self.interferometer.close()
+            for lock in self._locks:
+                lock.release()
 
     # -- hot path --------------------------------------------------------------------------------
     def read(self) -> float:
@@ -183,7 +193,7 @@ class HwAxis(Axis):
             acode = amp.finish()
         if icode != FAULT_NONE:
             self.set_fault(icode, ifm.detail)
-            if ifm.detail is D_IO or ifm.detail is D_EOF or ifm.detail is D_IFM_CLOSED:
+            if ifm.detail is D_IO or ifm.detail is D_EOF or ifm.detail is D_RESET or ifm.detail is D_IFM_CLOSED:
                 self.note_lost(icode, ifm.detail)
                 self._ifm_lost = True
         if acode != FAULT_NONE:

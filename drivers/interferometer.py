@@ -10,6 +10,7 @@ no logging, no exceptions for device problems: a fault code and a constant detai
 from __future__ import annotations
 
 import array
+import errno
 import fcntl
 import os
 import select
@@ -39,6 +40,9 @@ D_NO_REF = "interferometer: reference not set"
 D_IO = "interferometer: serial I/O error"
 D_CLOSED = "interferometer: port not open"
 D_EOF = "interferometer: the link closed (end of file)"
+D_RESET = "interferometer: the link closed (connection reset)"   # a socket:// link whose server died
+
+_RESET_ERRNOS = (errno.ECONNRESET, errno.EPIPE, errno.ECONNABORTED)
 
 _NO_ERR = 0
 _E_TIMEOUT = 1
@@ -337,8 +341,8 @@ class Interferometer:
             return
         try:
             fcntl.ioctl(self._fd, termios.FIONREAD, self._inq, True)
-        except OSError:
-            self._io_error()
+        except OSError as exc:
+            self._io_error(exc)
             return
         if self._inq[0] > 0:
             self.receive()
@@ -369,15 +373,15 @@ class Interferometer:
                 self._iov[0] = p.tail()
                 p.commit(os.readv(fd, self._iov))
             os.write(fd, REQ_POSITION)
-        except OSError:
-            self._io_error()
+        except OSError as exc:
+            self._io_error(exc)
             return False
         self.deadline = time.perf_counter() + self._timeout_s
         self._take()
         return True
 
-    def _io_error(self) -> None:
-        self.detail = D_IO
+    def _io_error(self, exc: OSError | None = None) -> None:
+        self.detail = D_RESET if exc is not None and exc.errno in _RESET_ERRNOS else D_IO
         self.bad_frames += 1
         self._code = FAULT_SENSOR
         self.done = True
@@ -390,8 +394,8 @@ class Interferometer:
         try:
             self._iov[0] = p.tail()
             n = os.readv(self._fd, self._iov)
-        except OSError:
-            self._io_error()
+        except OSError as exc:
+            self._io_error(exc)
             return
         if n == 0:
             # readable with nothing to read: the other end closed (a TCP link, a pty

@@ -397,3 +397,31 @@ def test_emulated_hw_sigterm_aborts(emulator):
     assert proc.returncode == 3 and "interrupted by SIGTERM" in err, err[-3000:]
     assert not out.exists()
     assert_drive_safe(emulator["ctl"])
+
+
+def test_one_process_per_device_a_second_one_is_refused_before_it_sends_a_frame(emulator):
+    """While one process drives the emulated devices (here this test's own HwAxis, as the
+    service's core would), `nctf design` and `nctf drive` refuse at once, name the holder
+    and touch nothing on the bus; once it closes them, they are free again
+    (drivers/device_lock.py)."""
+    from controller.deploy_config import build_axis, load
+    ctl = emulator["ctl"]
+    axis = build_axis(load(emulator["config"]))
+    axis.configure(400e-6)
+    try:
+        before = emu_status(ctl)
+        # (exit codes: nctf drive 2, nctf design 1 = "config or device error at start-up")
+        for argv, rc in ((["drive", "inspect"], 2), (["drive", "reset"], 2),
+                         (["design", "--out", str(emulator["tmp"] / "d.toml")], 1)):
+            r = subprocess.run(NCTF + argv + ["--config", str(emulator["config"])], cwd=ROOT, capture_output=True,
+                               text=True, timeout=60)
+            assert r.returncode == rc and f"is in use by pid {os.getpid()}" in r.stderr, (argv, r.stderr[-2000:])
+            assert "Traceback" not in r.stderr
+        after = emu_status(ctl)
+        assert after["sdo_downloads"] == before["sdo_downloads"] and after["drive_state"] == before["drive_state"]
+        assert not (emulator["tmp"] / "d.toml").exists()
+    finally:
+        axis.close()
+    r = subprocess.run(NCTF + ["drive", "inspect", "--config", str(emulator["config"])], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]

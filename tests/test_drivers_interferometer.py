@@ -366,3 +366,15 @@ def test_the_tick_never_selects_on_the_tty(board_factory, monkeypatch):
         assert all(ifm._fd not in r for r in seen), seen
     finally:
         ifm.close()
+
+
+def test_a_reset_connection_says_the_link_closed():
+    """A socket:// link whose server was killed reads ECONNRESET (a review saw "serial I/O
+    error" where docs/deploy.md says "the link closed"); any other OSError stays an I/O error."""
+    import errno
+    from drivers.interferometer import D_IO, D_RESET
+    ifm = Interferometer(InterferometerConfig(port="socket://127.0.0.1:1"))
+    for code, detail in ((errno.ECONNRESET, D_RESET), (errno.EPIPE, D_RESET), (errno.EIO, D_IO)):
+        ifm._io_error(OSError(code, "x"))
+        assert ifm.detail is detail and ifm._code == FAULT_SENSOR
+    assert "the link closed" in D_RESET

@@ -302,3 +302,28 @@ def test_an_estop_is_served_before_the_requests_that_came_with_it():
     batch = [[zmq.Frame(b"client"), zmq.Frame(msgpack.packb(r))] for r in reqs]
     fe.handle_batch(batch, 0.0)
     assert served == ["stop", "stop2", "traj", "st", "p"]
+
+
+def test_a_taken_port_is_refused_before_the_core_starts(tmp_path):
+    """A second `nctf serve` on a port in use stops before its core configures anything
+    (before, the core configured the devices and only the front-end then failed)."""
+    try:
+        from tests.test_service_subprocess import NCTF, ROOT, sim_config
+    except ImportError:  # pragma: no cover
+        from test_service_subprocess import NCTF, ROOT, sim_config
+    import subprocess
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen(1)
+    port = holder.getsockname()[1]
+    log = tmp_path / "serve.log"
+    try:
+        r = subprocess.run(NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", f"tcp://127.0.0.1:{port}",
+                                   "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(log)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        holder.close()
+    assert r.returncode == 2, r.stderr
+    assert f"the command endpoint tcp://127.0.0.1:{port} is in use" in r.stderr and "no device touched" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not log.exists() or "core" not in log.read_text()       # no core was started

@@ -386,3 +386,28 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
         assert all(allowed == {front_cpu} for allowed in front.values()), front
     finally:
         assert srv.stop() == 0
+
+
+@pytest.mark.parametrize("delay_s", [0.1, 0.6, 1.2])
+def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, delay_s):
+    """Ctrl-C reaches the whole process group, also while the processes still import
+    (a review got KeyboardInterrupt tracebacks in the first ~1.2 s): a clean exit (0 for
+    a stop by signal, 130 if the launcher itself was still starting), no traceback, no
+    process left."""
+    proc = subprocess.Popen(NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
+                                    "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(tmp_path / "serve.log")],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    time.sleep(delay_s)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (0, 130), err.decode()[-2000:]
+    assert b"Traceback" not in err, err.decode()[-3000:]
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        try:
+            os.killpg(proc.pid, 0)                       # anyone of the group left?
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError("processes of the service left after the stop")

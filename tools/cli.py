@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: subcommand -> (module, one-line help)
@@ -29,6 +30,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:                      # Ctrl-C before the command set its own handlers
+        print("nctf: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:                        # `nctf client status | head`: the reader left
+        try:
+            sys.stdout = open(os.devnull, "w")     # noqa: SIM115 - no flush error at exit either
+        except OSError:
+            pass
+        return 141
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="nctf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -44,6 +44,9 @@ def run(args: argparse.Namespace) -> int:
         over = {k: v for k, v in (("node_id", args.node_id), ("port", args.port)) if v is not None}
         cfg = with_overrides(cfg, over, prefix="amplifier.")     # node_id in 1..127, ... as in the file
         amp = Amplifier(cfg)
+        from drivers.device_lock import amplifier_lock
+        lock = amplifier_lock(cfg, amp.device)     # not under a running service (or design)
+        lock.acquire()
         amp.open()
         if args.action == "reset":
             from drivers import cia402_framing as f

@@ -849,10 +849,13 @@ def core_main(argv: list[str] | None = None) -> int:
     svc.install_signal_handlers()
     print("ready", flush=True)                          # the launcher starts the front-end now
     if not wait_for_frontend(ch, args.frontend_wait_s, lambda: svc.stop_requested):
-        log.error("startup_failed", error=f"no front-end within {args.frontend_wait_s} s"
-                  + (f" (stopped: {svc.stop_reason})" if svc.stop_requested else ""))
+        if svc.stop_requested:                           # the launcher's stop (the front-end failed, or a signal)
+            log.warning("stopped_during_startup", reason=svc.stop_reason, detail="stopped while waiting for the "
+                        "front-end (if it failed, its own line says why)")
+        else:
+            log.error("startup_failed", error=f"no front-end within {args.frontend_wait_s} s")
         svc._shutdown()
-        return 2
+        return 0 if svc.stop_requested else 2              # a stop by signal is exit 0 (docs/service.md)
     svc.frontend_connected = True
     svc._frontend_seen_ns = svc.clock.now_ns()
     return svc.run(seconds=args.seconds if args.seconds > 0 else None)

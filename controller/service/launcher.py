@@ -68,7 +68,8 @@ class Launcher:
             cmd += ["--seconds", repr(self.seconds)]
         if not self.realtime:
             cmd += ["--no-rt"]
-        self.core = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=process_env())
+        self.core = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=process_env(),
+                                     preexec_fn=_ignore_sigint)
         line = self.core.stdout.readline() if self.core.stdout else ""
         if line.strip() != "ready":
             self.core.wait()
@@ -81,14 +82,47 @@ class Launcher:
             cmd += ["--command", self.command]
         if self.telemetry:
             cmd += ["--telemetry", self.telemetry]
-        self.front = subprocess.Popen(cmd, env=process_env())
+        self.front = subprocess.Popen(cmd, env=process_env(), preexec_fn=_ignore_sigint)
         self._log("frontend_started", pid=self.front.pid)
+
+    def _endpoint_taken(self) -> str:
+        """A client endpoint another program holds ("" if free, or if the config does not
+        load: the core then says why). Checked before the core configures any device: a
+        second `nctf serve` used to configure the devices under the first one's loop and
+        only then find its port taken (a review)."""
+        try:
+            from controller import deploy_config
+            z = deploy_config.load(self.config).zmq
+        except Exception:  # noqa: BLE001 - the core reports a bad config, with its key
+            return ""
+        import zmq
+        ctx = zmq.Context()
+        try:
+            for name, ep in (("command", self.command or z.command), ("telemetry", self.telemetry or z.telemetry)):
+                if not ep.startswith("tcp://") or ep.endswith(":*"):
+                    continue
+                s = ctx.socket(zmq.PUB)
+                s.setsockopt(zmq.LINGER, 0)
+                try:
+                    s.bind(ep)
+                except zmq.ZMQError as exc:
+                    if exc.errno == zmq.EADDRINUSE:
+                        return (f"the {name} endpoint {ep} is in use (another nctf serve, or another program: "
+                                f"`ss -ltnp` shows which; or give --{name} another one)")
+                finally:
+                    s.close(0)
+        finally:
+            ctx.term()
+        return ""
 
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         self.stop_signal = signum
         core = self.core
         if core is not None and core.poll() is None and self.front is None:
-            core.send_signal(signum)        # still starting: it aborts its start-up (the drive left disabled)
+            # still starting: it aborts its start-up (the drive left disabled). SIGTERM, also
+            # for a Ctrl-C: the core ignores SIGINT until its handlers are in (_ignore_sigint),
+            # and SIGTERM's default action before them ends it before it touched anything
+            core.send_signal(signal.SIGTERM)
 
     def _on_hup(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         """SIGHUP (systemctl reload): the front-end reads its keys again; the core is not touched."""
@@ -103,8 +137,14 @@ class Launcher:
         for d in self.stale_removed:
             self._log("stale_runtime_dir_removed", path=d)
         try:
+            taken = self._endpoint_taken()
+            if taken:
+                print(f"nctf serve: {taken}; nothing started, no device touched", file=sys.stderr)
+                return EXIT_STARTUP
             if not self.start_core():
-                if self.stop_signal and self.core is not None and self.core.returncode == 0:
+                # a stop while starting: the core aborted its start-up (0), or our SIGTERM
+                # ended it before its handlers were in (nothing touched yet)
+                if self.stop_signal and self.core is not None and self.core.returncode in (0, -signal.SIGTERM):
                     self._log("stopped_during_startup", signal=signal.Signals(self.stop_signal).name)
                     return 0
                 return self.core.returncode if self.core and self.core.returncode else EXIT_STARTUP
@@ -170,6 +210,14 @@ def process_env() -> dict[str, str]:
     """The environment of the core and the front-end: ours, with single-threaded math
     libraries unless the user set them."""
     return {**SINGLE_THREADED_MATH, **os.environ}
+
+
+def _ignore_sigint() -> None:
+    """In the child before exec: a Ctrl-C reaches the whole process group, and a child
+    still importing (before its own handlers) died of it with a KeyboardInterrupt
+    traceback; the launcher forwards the stop itself, and the core installs its handlers
+    before it touches a device (found by a review)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _wait(p: subprocess.Popen | None, timeout_s: float) -> int:
