@@ -13,7 +13,7 @@ import pytest
 
 from controller.loop.recorder import FLAG_ACTIVE, FLAG_FAULT
 from controller.service import protocol as P
-from hal.errors import FAULT_INTERNAL
+from hal.errors import FAULT_INTERNAL, HalError
 from hal.interfaces import ACTIVE
 
 try:
@@ -337,3 +337,16 @@ def test_the_command_event_shows_the_arguments_as_sent():
     assert _public({"dt": 1e-3, "slot": 1, "tag": 123456789, "n": 1001}) == {"dt": 1e-3, "points_n": 1001}
     assert _public({"dt": 1e-3, "points": [0.0, 1e-6, 2e-6]}) == {"dt": 1e-3, "points_n": 3}
     assert _public({"target": 1e-3}) == {"target": 1e-3}
+
+
+def test_a_missing_design_file_is_said_in_status_and_refused_with_the_feedforward(tmp_path, capsys):
+    """A mistyped [loop] design runs the paper's design: status `design` says so and the
+    start-up warns; with the feedforward on it is an error that says the file is missing
+    (it said "has no [feedforward] table")."""
+    missing = str(tmp_path / "nonexistent-design.toml")
+    h = Harness(loop={"design": missing, "feedforward": False})
+    st = h.cmd("status")["result"]
+    assert st["design"] == {"path": missing, "source": "paper_design (the file does not exist)"}
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(HalError, match="nonexistent-design.toml .*does not exist"):
+        Harness(loop={"design": missing, "feedforward": True})

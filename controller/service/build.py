@@ -12,6 +12,13 @@ from controller.service import protocol as P
 from hal.errors import HalError
 
 
+def design_source(cfg: DeployConfig) -> dict[str, str]:
+    """Which NCTF design the laws run (status `design`): the file, or the paper's
+    numbers when the configured file does not exist."""
+    path = cfg.resolve(cfg.loop.design)
+    return {"path": str(path), "source": "file" if path.exists() else "paper_design (the file does not exist)"}
+
+
 def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
     """All laws of LAW_NAMES that the config makes available, built before the loop
     starts (a switch then only swaps a reference)."""
@@ -26,6 +33,9 @@ def build_laws(cfg: DeployConfig, log: Any) -> dict[str, Any]:
     else:
         design = paper_design()
         log.warning("design", source="paper_design", detail=f"{design_path} does not exist; using paper_design()")
+        import sys
+        print(f"nctf serve: warning: the design file {design_path} ([loop] design) does not exist: the NCTF laws "
+              f"run the paper's design (paper_design()); status `design` says which", file=sys.stderr)
     pddo_path = cfg.resolve(cfg.loop.controllers)
     pddo = load_pddo_all(pddo_path) if pddo_path.exists() else {}
     if not pddo:
@@ -49,6 +59,9 @@ def build_feedforward(cfg: DeployConfig, log: Any):
     path = cfg.resolve(cfg.loop.design)
     ffd = load_feedforward(path) if path.exists() else None
     if ffd is None and cfg.loop.feedforward:
+        if not path.exists():
+            raise HalError(f"{cfg.path} [loop] feedforward = true, but the design file {path} ([loop] design) does "
+                           "not exist (a typo? or run nctf design first)")
         raise HalError(f"{cfg.path} [loop] feedforward = true, but the design file {path} has no [feedforward] "
                        "table (re-run nctf design)")
     gain = ffd.gain_m_per_s2_per_a if ffd else (load_design(path).gain_m_per_s2_per_a if path.exists() else 6.12 / 10.5)

@@ -47,7 +47,7 @@ class ServiceTimeout(NctfError):
 @dataclass
 class Batch:
     """One decoded tlm message. Arrays (numpy, length n): k, t, xr, x, e, i, u_p1,
-    u_p2, integral, late, compute, flags. `gap`: tlm messages lost just before this
+    u_p2, integral, i_ff, late, compute, flags (docs/protocol.md, "tlm"). `gap`: tlm messages lost just before this
     one (seq jump - 1)."""
     seq: int
     k0: int

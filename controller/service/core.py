@@ -30,7 +30,7 @@ from controller.loop.tick import ControlLoop
 from controller.loop.trajectory import Buffered, Move, Sine, Step, Stop, spline_coefficients, stop_deceleration
 from controller.rt.clock import RtClock, VirtualClock, schedule
 from controller.rt.setup import setup_realtime, undo_realtime
-from controller.service.build import build_feedforward, build_laws, ranges_of
+from controller.service.build import build_feedforward, build_laws, design_source, ranges_of
 from controller.service.channel import ESTOP_RESERVE, K_REQ, CoreChannel
 from controller.service.slots import SlotError
 from controller.service import logs
@@ -78,6 +78,7 @@ class Service:
             for line in d.get("drive") or ():
                 self.log.info("drive_report", line=line)
         self.laws = laws if laws is not None else build_laws(cfg, self.log)
+        self.design_info = design_source(cfg)
         if cfg.loop.controller not in self.laws:
             raise HalError(f"controller {cfg.loop.controller!r} is not available; have {sorted(self.laws)}")
         from controller.loop.trajectory import Reference
@@ -175,6 +176,7 @@ class Service:
             "requests": self.requests,
             "uptime_s": time.time() - self.started_unix_s,
             "rt": {r["step"]: r["applied"] for r in self.rt_report},
+            "design": self.design_info,
         }
         return out
 
