@@ -53,7 +53,7 @@ class RtSection:
     cpu: int = field(default=-1, metadata=rng(-1, 1023, "pin to this CPU; -1: do not pin"))
     mlockall: bool = True
     gc_freeze: bool = True
-    spin_s: float = field(default=100e-6, metadata=rng(0.0, 0.1, "spin (busy-wait) the last part before a deadline"))
+    spin_s: float = field(default=100e-6, metadata=rng(0.0, 0.1, "spin (busy-wait) the last part before a deadline, while active"))
     #: PM QoS (controller.rt.setup.hold_cpu_latency): no CPU sleeps in an idle state that
     #: takes longer than this to leave while the loop runs; -1: do not ask
     cpu_latency_us: int = field(default=0, metadata=rng(-1, 10**6, "longest CPU wake-up from idle [us] while the loop runs; -1: do not ask"))

@@ -271,3 +271,22 @@ def test_overrun_summary_at_most_once_a_second():
     summaries = [e for e in h.log_events() if e["event"] == "overruns"]
     assert [s["count"] for s in summaries] == [20, 1]
     assert summaries[0]["skipped_ticks"] == 20 and summaries[1]["total"] == 21
+
+
+def test_overruns_while_inactive_are_counted_never_a_fault():
+    """Nothing is energised while inactive: overruns count, and the loop keeps its spin
+    (the wait's last ~100 us on the CPU) only while active."""
+    clock = VirtualClock()
+    clock.spin_ns = 100_000                       # as an RtClock's spin_s = 100 us
+    h = Harness(clock=clock, rt={"overrun_fault_count": 3, "overrun_window_s": 1.0})
+    h.ticks(10)
+    assert clock.spin_ns == 0                     # inactive: no spin
+    for w in (20, 25, 30, 35, 40, 45):
+        clock.add_lateness(w, 1.0e-3)
+    h.ticks(60)
+    st = h.cmd("status")["result"]
+    assert st["state"] == "inactive" and st["overruns"] == 6 and st["fault"] == "none"
+    assert h.cmd("enable")["ok"]
+    assert clock.spin_ns == 100_000               # active: the spin is back
+    h.cmd("disable")
+    assert clock.spin_ns == 0

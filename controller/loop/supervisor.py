@@ -99,7 +99,9 @@ class Supervisor:
             j = 0
         self._ovr_j = j
         # times[j] is now the oldest of the last N+1 overruns
-        if t_s - times[j] <= self.overrun_window_s and self.overrun_fault:
+        # a fault only while active: inactive, nothing is energised, and a latched
+        # fault would only have to be reset (a review got one on an idle service)
+        if t_s - times[j] <= self.overrun_window_s and self.overrun_fault and self.axis.state == ACTIVE:
             self.trip(FAULT_OVERRUN, _D_OVERRUN)
 
     def check(self, xr_m: float, x_m: float, current_a: float, at_limit: bool = False) -> float:

@@ -61,6 +61,8 @@ class Service:
         self.period_s = cfg.loop.period_s
         self.period_ns = int(round(cfg.loop.period_s * 1e9))
         self.clock = clock if clock is not None else RtClock(cfg.rt.spin_s)
+        self._spin_ns = self.clock.spin_ns     # applied while active (_check_state_change)
+        self.clock.spin_ns = 0                 # it starts inactive
         self.realtime = isinstance(self.clock, RtClock) if realtime is None else realtime
         self.axis = axis if axis is not None else build_axis(cfg)
         amp_cfg = getattr(getattr(self.axis, "cfg", None), "amplifier", None)
@@ -190,6 +192,9 @@ class Service:
             return
         old = self._last_state
         self._last_state = st
+        # the spin before each deadline only while the loop controls: inactive or
+        # faulted, a late wake-up moves nothing, and the spin cost half a CPU for it
+        self.clock.spin_ns = self._spin_ns if st[0] == "active" else 0
         sup = self.supervisor
         if st[1] != FAULT_NONE and old[1] == FAULT_NONE:
             # a fault tripped in the tick: the reference stops where the stage is
