@@ -59,3 +59,17 @@ def test_the_core_writer_renders_itself_when_no_front_end_takes_the_line():
     log.warning("final_state", state="inactive", current_a=0.0)
     line = json.loads(stream.getvalue())
     assert line["event"] == "final_state" and line["current_a"] == 0.0 and line["timestamp"].endswith("Z")
+
+
+def test_library_log_records_become_json_lines_and_socketcand_fragments_are_quiet():
+    import io
+    import json
+    import logging
+    from controller.service import logs
+    buf = io.StringIO()
+    logs.configure("info", stream=buf)
+    logging.getLogger("canopen.sdo.client").warning("Transfer aborted by client with code 0x%08X", 0x05040000)
+    logging.getLogger("can.socketcand").warning("Got incomplete message => waiting for more data")
+    lines = [json.loads(ln) for ln in buf.getvalue().splitlines()]
+    assert lines == [{"logger": "canopen.sdo.client", "event": "Transfer aborted by client with code 0x05040000",
+                      "level": "warning", "timestamp": lines[0]["timestamp"]}]

@@ -35,7 +35,36 @@ def configure(level: str = "info", file: str = "", stream: IO[str] | None = None
         logger_factory=structlog.WriteLoggerFactory(file=out),
         cache_logger_on_first_use=False,
     )
+    route_stdlib_logging()
     return out
+
+
+class _ToStructlog(logging.Handler):
+    """The libraries' stdlib log records (python-can, canopen) as our JSON lines, with
+    their logger's name: before, they reached stderr as bare text between the JSON
+    lines ("Transfer aborted by client with code 0x05040000")."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            name = record.levelname.lower()
+            log = structlog.get_logger("nctf.lib")
+            getattr(log, name if name in _LEVELS else "warning")(record.getMessage(), logger=record.name)
+        except Exception:  # noqa: BLE001 - a log record must never raise into its library
+            pass
+
+
+def route_stdlib_logging() -> None:
+    """Warnings and errors of the libraries through structlog (configure() calls it).
+    python-can's socketcand warns "Got incomplete message => waiting for more data" each
+    time TCP splits a frame, which is normal: its logger is set to errors only (a
+    review counted 144 such lines in one start-up)."""
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if isinstance(h, _ToStructlog)]:
+        root.removeHandler(h)
+    root.addHandler(_ToStructlog(level=logging.WARNING))
+    if root.level == logging.NOTSET or root.level > logging.WARNING:
+        root.setLevel(logging.WARNING)
+    logging.getLogger("can.socketcand").setLevel(logging.ERROR)
 
 
 def _default(obj: Any) -> Any:
