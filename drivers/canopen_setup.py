@@ -468,10 +468,11 @@ def _start_up(cfg: AmplifierConfig, sdo: Sdo, node: Any, period_s: float, rep: D
         raise HalError(f"{obj_text(f.OD_DEVICE_TYPE)}: expected device profile 402 (0x0192) in bits 0..15, read "
                        f"0x{rep.device_type:08X}: not a CiA 402 drive", device=dev)
     read_identity(sdo, rep)
-    for sub, want, got in ((1, cfg.vendor_id, rep.vendor_id), (2, cfg.product_code, rep.product_code),
-                           (3, cfg.revision_number, rep.revision_number)):
+    for sub, key, want, got in ((1, "vendor_id", cfg.vendor_id, rep.vendor_id),
+                                (2, "product_code", cfg.product_code, rep.product_code),
+                                (3, "revision_number", cfg.revision_number, rep.revision_number)):
         if want >= 0:
-            sdo.expect(f.OD_IDENTITY, sub, want, got, "identity in the config")
+            sdo.expect(f.OD_IDENTITY, sub, want, got, f"[hw.amplifier] {key} in the config")
     # NMT pre-operational: PDO parameters may be changed, no PDO is processed meanwhile
     node.nmt.send_command(f.NMT_PRE_OPERATIONAL)
     # -- 2. not enabled, not in fault ------------------------------------------------------------------
@@ -522,7 +523,8 @@ def _start_up(cfg: AmplifierConfig, sdo: Sdo, node: Any, period_s: float, rep: D
     rep.bus_load, rep.bus_load_text = bus_load(cfg, period_s, rpdo_bytes, tpdo_bytes)
     if rep.bus_load > cfg.max_bus_load:
         raise HalError(f"bus load too high: {rep.bus_load_text}; the limit max_bus_load is "
-                       f"{100 * cfg.max_bus_load:.0f} %", code="config", device=dev)
+                       f"{100 * cfg.max_bus_load:.0f} % (a longer [loop] period_s, a higher bit rate, or fewer "
+                       f"bytes in rpdo1_mapping / tpdo1_mapping)", code="config", device=dev)
     # -- 6. watchdog timing ----------------------------------------------------------------------------------
     wd_ms = int(math.ceil(cfg.watchdog_timeout_s * 1e3 - 1e-9))
     if cfg.watchdog_timeout_s < 2 * period_s:

@@ -122,7 +122,14 @@ class Interferometer:
                                         stopbits=1, timeout=0, write_timeout=cfg.startup_timeout_s,
                                         exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise HalError(f"cannot open the serial port at {cfg.baudrate} baud: {exc}", device=self.device) from None
+            hint = ""
+            if "://" not in cfg.port and not os.path.exists(cfg.port):
+                hint = (" (no such device: check [hw.interferometer] port" + ("; a dangling link: is nctf emulate "
+                        "running?" if os.path.islink(cfg.port) else "") + ")")
+            elif "lock" in str(exc).lower():
+                hint = " (another program has it open: `fuser` shows which)"
+            raise HalError(f"cannot open the serial port at {cfg.baudrate} baud: {exc}{hint}",
+                           device=self.device) from None
         try:
             fd = ser.fileno()
         except Exception:  # noqa: BLE001 - URL handlers without a descriptor

@@ -295,7 +295,14 @@ def test_silent_board_fails_identify_naming_the_port(board_factory):
 def test_missing_port_names_it():
     with pytest.raises(HalError) as exc:
         Interferometer(InterferometerConfig(port="/dev/nctf-no-such-port")).open(400e-6)
-    assert "/dev/nctf-no-such-port" in str(exc.value)
+    assert "/dev/nctf-no-such-port" in str(exc.value) and "check [hw.interferometer] port" in str(exc.value)
+
+
+def test_a_dangling_link_asks_whether_the_emulator_runs(tmp_path):
+    link = tmp_path / "pty"
+    link.symlink_to(tmp_path / "gone")                 # what a SIGKILLed nctf emulate leaves
+    with pytest.raises(HalError, match="a dangling link: is nctf emulate running"):
+        Interferometer(InterferometerConfig(port=str(link))).open(400e-6)
 
 
 def test_status_request_reads_count_and_beam(board_factory):
