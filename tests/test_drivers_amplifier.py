@@ -354,6 +354,7 @@ def test_identity_mismatch_is_refused(drive_factory):
     with pytest.raises(HalError) as exc:
         amp.configure(PERIOD_S)
     assert "0x1018:01" in str(exc.value) and "154" in str(exc.value) and "251" in str(exc.value)
+    assert "[hw.amplifier] vendor_id" in str(exc.value)
     amp.close()
 
 
