@@ -411,3 +411,22 @@ def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, de
         time.sleep(0.05)
     else:
         raise AssertionError("processes of the service left after the stop")
+
+
+def test_nctf_client_plays_a_trajectory_file(tmp_path):
+    pts = tmp_path / "ramp.txt"
+    pts.write_text("# m, one per line\n" + "\n".join(f"{x:.9e}" for x in np.linspace(0.0, 50e-6, 101)) + "\n")
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2\n3 4\n")
+    srv = Server(tmp_path)
+    try:
+        ep = ["--command-endpoint", srv.command, "--telemetry-endpoint", srv.telemetry, "--timeout", "20"]
+        run = lambda *a: subprocess.run(NCTF + ["client", *ep, *a], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert run("enable").returncode == 0
+        r = run("trajectory", str(pts), "--dt", "0.002")
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["result"]["duration_s"] == pytest.approx(0.2, abs=0.01)
+        r = run("trajectory", str(bad), "--dt", "0.002")
+        assert r.returncode == 2 and "one position [m] per point" in r.stderr and "Traceback" not in r.stderr
+    finally:
+        srv.stop()

@@ -1,4 +1,4 @@
-"""`nctf client status|enable|disable|step|move|sine|hold|estop|reset|controller|ping`:
+"""`nctf client status|enable|disable|step|move|sine|trajectory|hold|stop|estop|reset|controller|ping`:
 one command to a running service (controller.service.client), the reply printed as JSON."""
 
 from __future__ import annotations
@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("frequency", type=float, help="Hz")
     p.add_argument("--cycles", type=float, default=None)
     p.add_argument("--offset", type=float, default=None, help="m (default: the present reference)")
+    p = sub.add_parser("trajectory", help="play the points of FILE [m] at spacing --dt (a cubic spline)")
+    p.add_argument("file", help=".npy (one array), or text: one position per line (numpy.loadtxt)")
+    p.add_argument("--dt", type=float, required=True, help="s between points, at least the loop period")
     p = sub.add_parser("controller", help="switch the control law")
     from controller.laws.base import LAW_NAMES
     p.add_argument("name", choices=LAW_NAMES)
@@ -54,7 +57,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 #: commands that need control on a service with keys: the command line takes control for
 #: the one command and gives it back (a motion it started runs on; anyone can estop it)
-NEEDS_CONTROL = ("enable", "disable", "hold", "stop", "reset", "step", "move", "sine", "controller")
+NEEDS_CONTROL = ("enable", "disable", "hold", "stop", "reset", "step", "move", "sine", "trajectory", "controller")
+
+
+def read_points(path: str):
+    """A trajectory file: .npy, or text with one position [m] per line ('#' comments)."""
+    import numpy as np
+    from hal.errors import NctfError
+    try:
+        pts = np.load(path) if path.endswith(".npy") else np.loadtxt(path, ndmin=1)
+    except (OSError, ValueError) as exc:
+        raise NctfError(f"{path}: not a list of positions: {exc}") from None
+    pts = np.asarray(pts, dtype=float)
+    if pts.ndim != 1:
+        raise NctfError(f"{path}: {pts.ndim}-D array of shape {pts.shape}; one position [m] per point, one column")
+    return pts
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
                 res = c.move_to(args.target, args.v_max, args.a_max)
             elif args.cmd == "sine":
                 res = c.sine(args.amplitude, args.frequency, cycles=args.cycles, offset_m=args.offset)
+            elif args.cmd == "trajectory":
+                res = c.trajectory(read_points(args.file), args.dt)
             elif args.cmd == "controller":
                 res = c.controller(args.name, args.feedforward)
             else:
