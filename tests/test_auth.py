@@ -80,8 +80,9 @@ def test_a_port_already_taken_is_a_clear_start_up_error(tmp_path):
         holder.close(0)
         ctx.term()
     assert r.returncode == 2, r.stderr[-2000:]
-    line = [ln for ln in r.stderr.splitlines() if "cannot bind" in ln]
-    assert line and "Address already in use" in line[0] and f":{port}" in line[0] and "ss -ltnp" in line[0]
+    # refused by the launcher before the core starts (test_frontend.py: no device touched)
+    line = [ln for ln in r.stderr.splitlines() if "is in use" in ln]
+    assert line and f"tcp://127.0.0.1:{port} is in use" in line[0] and "ss -ltnp" in line[0]
 
 
 def test_a_non_loopback_bind_without_keys_is_refused_saying_what_to_add(tmp_path):

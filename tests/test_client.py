@@ -88,7 +88,7 @@ def test_trace_cuts_the_loop_clock_window_drops_old_batches_and_counts_lost_ones
         c.close()
 
 
-def test_subscribe_adds_topics_to_an_open_subscription_and_yields_only_those_asked(publisher):
+def test_subscribe_adds_topics_to_an_open_subscription(publisher):
     pub, endpoint = publisher
     c = Client("tcp://127.0.0.1:1", endpoint, timeout_s=0.2)
     try:
@@ -97,7 +97,7 @@ def test_subscribe_adds_topics_to_an_open_subscription_and_yields_only_those_ask
         for j in range(200):                               # evt subscribed later must still arrive
             pub.send_multipart(tlm_at(j, 25 * j))
             pub.send_multipart([b"evt", P.pack({"v": 1, "seq": j, "kind": "fault"})])
-            got = next(iter(c.subscribe(("evt",), timeout_s=0.02)), None)
+            got = next((m for m in c.subscribe(("evt",), timeout_s=0.02) if isinstance(m, Message)), None)
             if got is not None:
                 break
         assert isinstance(got, Message) and got.topic == "evt" and got.data["kind"] == "fault"

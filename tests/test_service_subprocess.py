@@ -388,12 +388,14 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
         assert srv.stop() == 0
 
 
-@pytest.mark.parametrize("delay_s", [0.1, 0.6, 1.2])
+@pytest.mark.parametrize("delay_s", [0.6, 1.2, 2.0])
 def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, delay_s):
     """Ctrl-C reaches the whole process group, also while the processes still import
     (a review got KeyboardInterrupt tracebacks in the first ~1.2 s): a clean exit (0 for
     a stop by signal, 130 if the launcher itself was still starting), no traceback, no
-    process left."""
+    process left. (Not at 0.1 s: there the launcher's interpreter is still in its own
+    start-up, where a SIGINT can end it with Python's "init_import_site" fatal error,
+    before any code of ours runs.)"""
     proc = subprocess.Popen(NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(tmp_path / "serve.log")],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)

@@ -350,12 +350,11 @@ class Client:
         `timeout_s` without any message (None: never); `first_timeout_s`, if given, is
         the wait for the first message instead (a subscription takes a moment to reach
         the service: the first wait may be longer than the gaps of a live stream).
-        Topics not yet subscribed are subscribed now; messages of other topics the
-        socket carries (an earlier open_subscription) are read and not yielded."""
+        Topics not yet subscribed are subscribed now (they take a moment to arrive);
+        every topic the socket carries is yielded (those of an earlier open_subscription too)."""
         self.open_subscription(topics)
         assert self.sub is not None
         sub = self.sub
-        wanted = {t.encode() for t in topics}
         wait_s = first_timeout_s if first_timeout_s is not None else timeout_s
         while True:
             frames = getattr(self, "_pending", None)
@@ -365,10 +364,7 @@ class Client:
                     return
                 frames = sub.recv_multipart()
             wait_s = timeout_s
-            if frames[0] in wanted:               # the socket may carry other topics (open_subscription)
-                yield self._decode(frames)
-            else:
-                self._decode(frames)              # (its seq still counts for that topic's gaps)
+            yield self._decode(frames)
 
     def _decode(self, frames: list[bytes]) -> Batch | Message:
         topic = frames[0].decode()
