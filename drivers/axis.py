@@ -54,6 +54,9 @@ class HwAxis(Axis):
         self._locks = (interferometer_lock(cfg.interferometer, self.interferometer.device),
                        amplifier_lock(cfg.amplifier, self.amplifier.device))
 
+    #: reset notes a position change beyond this across a fault (reset_note)
+    POSITION_JUMP_NOTE_M = 10e-6
+
     # -- lifecycle -----------------------------------------------------------------------
     def _configure(self) -> None:
         cfg = self.cfg
@@ -143,6 +146,9 @@ class HwAxis(Axis):
     def _reset_devices(self) -> bool:
         ifm, amp = self.interferometer, self.amplifier
         self._pending_a = 0.0
+        self.reset_note = ""
+        before_m = ifm.position_m                # the last good position, from before the fault
+        reopened = self._ifm_lost
         if (self._ifm_lost or self._amp_lost) and not self._reopen_lost():
             return False
         try:
@@ -152,6 +158,16 @@ class HwAxis(Axis):
         except HalError as exc:
             self.fault_detail = str(exc)
             return False
+        jump_m = ifm.position_m - before_m
+        if abs(jump_m) > self.POSITION_JUMP_NOTE_M:
+            # not refused (a table pushed back inside the travel by hand is the travel
+            # fault's own remedy), but said: after a board power-cycle its zero is not
+            # the stage's any more, and every position limit moved with it
+            self.reset_note = (f"the interferometer's position changed by {jump_m * 1e3:+.6f} mm across the fault "
+                               f"({before_m * 1e3:.6f} -> {ifm.position_m * 1e3:.6f} mm)"
+                               + ("; its link was lost and reopened: if the board restarted, its zero is not the "
+                                  "stage's any more (the soft travel limits moved with it): re-reference before "
+                                  "moving" if reopened else ""))
         if not amp.fault_reset():
             self.fault_detail = (f"{amp.device}: {amp.reset_refusal}" if amp.reset_refusal else
                                  f"{amp.device}: still in fault ({amp._sw_text()}, {amp._emcy_text()})")

@@ -88,6 +88,10 @@ class Axis(ABC):
         finally:
             self.state = UNCONFIGURED
 
+    #: what the last successful reset() found worth saying (a position that jumped
+    #: across the fault, ...): the service logs it and puts it in reset's reply
+    reset_note = ""
+
     #: a device's transport seen gone in the last read()/write() (closed port, EOF,
     #: connection reset): FAULT_SENSOR / FAULT_ACTUATOR and the detail, else FAULT_NONE.
     #: Kept apart from fault_code (first fault wins) so the service can name the cause

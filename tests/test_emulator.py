@@ -117,6 +117,21 @@ def test_beam_loss_is_a_beam_fault_and_reset_needs_the_beam(emu, axis):
     assert axis.reset() is False
     emu.command("clear")
     assert axis.reset() is True and axis.state == INACTIVE
+    assert axis.reset_note == ""                       # the table did not move meanwhile
+
+
+def test_reset_says_when_the_position_changed_across_the_fault(emu, axis):
+    """Not refused (pushing the table back by hand is the travel fault's remedy), but
+    said: after a board restart every position limit would have moved with its zero."""
+    axis.enable()
+    run_ticks(axis, 0.0, 3)
+    assert emu.command("beam_lost 1") == "ok"
+    run_ticks(axis, 0.0, 3)
+    assert axis.state == FAULT
+    assert emu.command("set_position 0.005") == "ok"   # moved while faulted: 5 mm
+    emu.command("clear")
+    assert axis.reset() is True
+    assert "changed by +5.0" in axis.reset_note and "mm across the fault" in axis.reset_note, axis.reset_note
 
 
 def wait_applied_zero(emu, timeout_s=3.0):

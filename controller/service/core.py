@@ -301,6 +301,10 @@ class Service:
             why = why or f"the axis reports its cause persists: {self.axis.fault_detail or 'fault'}"
             raise P.ProtocolError(P.WRONG_STATE, f"cannot reset: {why}")
         self.reference.hold(self.loop.x_m)
+        note = self.axis.reset_note
+        if note:
+            self.log.warning("reset_note", detail=note)
+            return {"note": note}
         return {}
 
     def _hold(self, a: dict, t_next: float) -> dict[str, Any]:
