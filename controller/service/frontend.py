@@ -510,6 +510,8 @@ class FrontEnd:
 def _not_estop(frames: list[Any]) -> bool:
     """Sort key: False for an estop request (its payload is the last frame)."""
     last = frames[-1]
+    if len(last) > P.PEEK_ID_MAX_BYTES:                 # a trajectory's points: not an estop, not copied
+        return True
     return not P.is_estop(last.bytes if isinstance(last, zmq.Frame) else last)
 
 
