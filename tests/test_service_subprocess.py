@@ -399,9 +399,14 @@ def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, de
     proc = subprocess.Popen(NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(tmp_path / "serve.log")],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    time.sleep(delay_s)
-    os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        time.sleep(delay_s)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:                          # never leave a service running (it did once)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     assert proc.returncode in (0, 130), err.decode()[-2000:]
     assert b"Traceback" not in err, err.decode()[-3000:]
     end = time.monotonic() + 10
@@ -432,3 +437,24 @@ def test_nctf_client_plays_a_trajectory_file(tmp_path):
         assert r.returncode == 2 and "one position [m] per point" in r.stderr and "Traceback" not in r.stderr
     finally:
         srv.stop()
+
+
+def test_a_ctrl_c_an_import_swallowed_still_stops_serve_before_anything_starts(tmp_path, monkeypatch):
+    """tools.cli remembers every SIGINT (INTERRUPTED): a KeyboardInterrupt that some
+    library's import swallowed cannot make `nctf serve` go on and serve (one CI run: a
+    Ctrl-C 0.1 s after the start, then a service running for 20 minutes)."""
+    from controller.service.launcher import Launcher
+    started = []
+    monkeypatch.setattr(Launcher, "start_core", lambda self: started.append(1) or False)
+    la = Launcher(str(sim_config(tmp_path)), log_file=str(tmp_path / "serve.log"), interrupted=lambda: True)
+    assert la.run() == 130 and started == []
+    assert not la.runtime_dir.exists()
+    assert "stopped_before_start" in (tmp_path / "serve.log").read_text()
+    # and the command line's handler remembers a KeyboardInterrupt even when it is caught
+    import tools.cli as cli
+    monkeypatch.setattr(cli, "INTERRUPTED", [])
+    try:
+        cli._on_sigint(signal.SIGINT, None)
+    except KeyboardInterrupt:
+        pass                                             # what a bare `except:` in an import does
+    assert cli.interrupted()

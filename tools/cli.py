@@ -29,7 +29,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: SIGINTs seen by the handler below: an import that swallows the KeyboardInterrupt
+#: (a bare `except:` in some library) cannot make the process forget it. One CI run of a
+#: Ctrl-C 0.1 s after `nctf serve` started showed it: the launcher went on and served
+#: for 20 minutes. Commands that start something long check it (`interrupted()`).
+INTERRUPTED: list[int] = []
+
+
+def _on_sigint(signum: int, frame: object) -> None:
+    INTERRUPTED.append(signum)
+    raise KeyboardInterrupt
+
+
+def interrupted() -> bool:
+    return bool(INTERRUPTED)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)   # the same behaviour, remembered
     try:
         return _main(argv)
     except KeyboardInterrupt:                      # Ctrl-C before the command set its own handlers
@@ -58,6 +77,8 @@ def _main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     module = importlib.import_module(COMMANDS[name][0])
+    if INTERRUPTED:                                # swallowed by an import: still a Ctrl-C
+        raise KeyboardInterrupt
     cmd_parser = argparse.ArgumentParser(prog=f"nctf {name}", description=COMMANDS[name][1])
     module.add_arguments(cmd_parser)
     from tools.argtypes import allow_negative_numbers

@@ -36,5 +36,6 @@ def run(args: argparse.Namespace) -> int:
     except NctfError as exc:
         print(f"nctf serve: {exc}", file=sys.stderr)
         return 2
+    from tools.cli import interrupted
     return serve(args.config, seconds=args.seconds, command=args.command, telemetry=args.telemetry,
-                 log_file=args.log_file, realtime=not args.no_rt)
+                 log_file=args.log_file, realtime=not args.no_rt, interrupted=interrupted)

@@ -32,13 +32,15 @@ EXIT_STARTUP = 2
 
 class Launcher:
     def __init__(self, config: str, *, seconds: float = 0.0, command: str | None = None,
-                 telemetry: str | None = None, log_file: str | None = None, realtime: bool = True) -> None:
+                 telemetry: str | None = None, log_file: str | None = None, realtime: bool = True,
+                 interrupted: Any = lambda: False) -> None:
         self.config = str(resolve_config(config, missing_ok=True).resolve())  # a path or a bundled name
         self.seconds = seconds
         self.command = command
         self.telemetry = telemetry
         self.log_file = log_file
         self.realtime = realtime
+        self.interrupted = interrupted       # a Ctrl-C before run() (tools.cli.interrupted)
         self.runtime_dir = C.private_dir(owner=True)
         self.stale_removed = C.remove_stale_dirs(self.runtime_dir.parent)   # left by a launcher killed with SIGKILL
         self.core: subprocess.Popen | None = None
@@ -134,6 +136,11 @@ class Launcher:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGHUP, self._on_hup)
+        if self.interrupted():
+            # a Ctrl-C while this process started, that an import swallowed: nothing started yet
+            self._log("stopped_before_start", signal="SIGINT")
+            shutil.rmtree(self.runtime_dir, ignore_errors=True)
+            return 130
         for d in self.stale_removed:
             self._log("stale_runtime_dir_removed", path=d)
         try:
