@@ -1,8 +1,10 @@
 """`nctf serve`: start the real-time core and the front-end as two processes with one
 config, supervise them, give one exit code (docs/service.md, "Two processes").
 
-- The core starts first (it configures the devices and binds the channel in a
-  private 0700 directory), then the front-end (it binds the client sockets).
+- The client ports are checked first (one in use: exit 2, nothing started). Then the
+  core starts (it configures the devices, under their locks, drivers/device_lock.py, and
+  binds the channel in a private 0700 directory), then the front-end (it binds the
+  client sockets).
 - SIGTERM or SIGINT: the core is stopped first (it disables the amplifier with zero
   current and reports), then the front-end, which forwards the core's last lines.
 - The front-end dies: the core holds the stage; the front-end is started again (at
