@@ -836,8 +836,14 @@ def core_main(argv: list[str] | None = None) -> int:
                      trajectory_points_max=cfg.commands.trajectory_points_max)
     writer, log = core_logger(ch, stream, cfg.log.level)
 
+    stops: list[int] = []
+
     def interrupt(signum: int, frame: Any) -> None:  # noqa: ARG001
-        raise StartupInterrupted(signal.Signals(signum).name)
+        # once: a Ctrl-C reaches this process and the launcher then sends SIGTERM too;
+        # a second raise landed in the first one's clean-up (a traceback, exit 1)
+        stops.append(signum)
+        if len(stops) == 1:
+            raise StartupInterrupted(signal.Signals(signum).name)
 
     # a stop while the devices start up (an SDO start-up can wait seconds for a booting
     # drive): abort it, the drive left disabled by start_up's own clean-up

@@ -29,6 +29,7 @@ from config import resolve as resolve_config
 from controller.service import channel as C
 
 RESTARTS_PER_MINUTE = 5
+STARTUP_STOP_S = 15        # a stop during start-up: the core's longest wait (an SDO boot) is shorter
 EXIT_STARTUP = 2
 
 
@@ -127,6 +128,16 @@ class Launcher:
             # for a Ctrl-C: the core ignores SIGINT until its handlers are in (_ignore_sigint),
             # and SIGTERM's default action before them ends it before it touched anything
             core.send_signal(signal.SIGTERM)
+            # and never wait for it without bound: a core that has not ended its start-up
+            # STARTUP_STOP_S later is killed (the drive's own watchdog then disables it)
+            signal.signal(signal.SIGALRM, self._on_startup_stop_timeout)
+            signal.alarm(STARTUP_STOP_S)
+
+    def _on_startup_stop_timeout(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        core = self.core
+        if core is not None and core.poll() is None and self.front is None:
+            self._log("core_killed", detail=f"still starting {STARTUP_STOP_S} s after the stop request")
+            core.kill()
 
     def _on_hup(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         """SIGHUP (systemctl reload): the front-end reads its keys again; the core is not touched."""
