@@ -167,7 +167,8 @@ class Launcher:
                 if self.stop_signal and self.core is not None and self.core.returncode in (0, -signal.SIGTERM):
                     self._log("stopped_during_startup", signal=signal.Signals(self.stop_signal).name)
                     return 0
-                return self.core.returncode if self.core and self.core.returncode else EXIT_STARTUP
+                rc = self.core.returncode if self.core is not None else None
+                return (128 - rc if rc < 0 else rc) if rc else EXIT_STARTUP    # killed by a signal: 128 + n
             self._log("core_started", pid=self.core.pid, runtime_dir=str(self.runtime_dir))
             self.start_front()
             return self._supervise()
