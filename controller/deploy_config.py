@@ -181,7 +181,7 @@ def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = 
         raise ConfigError(f"{where} [limits]: key 'current_fault_a' = {lim.current_fault_a} exceeds "
                           f"'current_clamp_a' = {lim.current_clamp_a}: the laws' output is clamped there, so the "
                           f"current fault could never trip (to clamp without a fault, raise current_fault_ticks)")
-    if lim.soft_travel_m + lim.travel_margin_m >= out.stage.travel_limit_m:
+    if lim.travel_trip_m >= out.stage.travel_limit_m:
         raise ConfigError(f"{where} [limits]: keys 'soft_travel_m' + 'travel_margin_m' = {lim.soft_travel_m} + "
                           f"{lim.travel_margin_m} m (where the travel fault trips) must lie inside the travel "
                           f"range +-{out.stage.travel_limit_m} m")

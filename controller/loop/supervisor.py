@@ -30,6 +30,11 @@ class Limits:
     current_fault_ticks: int = field(default=2500, metadata=rng(1, 10**9, "... for this many consecutive ticks is a fault"))
     following_error_m: float = field(default=5e-3, metadata=rng(0.0, 1.0, "|xr - x| beyond this is a fault"))
 
+    @property
+    def travel_trip_m(self) -> float:
+        """|x| beyond this is the travel fault."""
+        return self.soft_travel_m + self.travel_margin_m
+
 
 # constant detail strings: set_fault in the tick must not build strings
 _D_TRAVEL = "soft travel limit"
@@ -118,7 +123,7 @@ class Supervisor:
         if self.fault_code != FAULT_NONE or axis.state != ACTIVE:
             return 0.0
         lim = self.limits
-        trip_m = lim.soft_travel_m + lim.travel_margin_m
+        trip_m = lim.travel_trip_m
         if x_m > trip_m or x_m < -trip_m:
             self.trip(FAULT_TRAVEL, _D_TRAVEL)
             self.fault_xr_m = xr_m
@@ -157,7 +162,7 @@ class Supervisor:
         lim, code = self.limits, self.fault_code
         x_mm, xr_mm = self.fault_x_m * 1e3, self.fault_xr_m * 1e3
         if code == FAULT_TRAVEL and self.fault_detail is _D_TRAVEL:
-            return (f"{_D_TRAVEL}: x = {x_mm:.6f} mm beyond +-{(lim.soft_travel_m + lim.travel_margin_m) * 1e3:g} mm "
+            return (f"{_D_TRAVEL}: x = {x_mm:.6f} mm beyond +-{lim.travel_trip_m * 1e3:g} mm "
                     f"([limits] soft_travel_m {lim.soft_travel_m * 1e3:g} mm + travel_margin_m "
                     f"{lim.travel_margin_m * 1e3:g} mm); xr = {xr_mm:.6f} mm")
         if code == FAULT_FOLLOWING and self.fault_detail is _D_FOLLOWING:
@@ -176,8 +181,7 @@ class Supervisor:
     def cause_persists(self) -> str:
         """Why reset() would refuse now ("" if it would not). Not tick-safe."""
         if self.fault_code == FAULT_TRAVEL:
-            lim = self.limits
-            s = lim.soft_travel_m + lim.travel_margin_m
+            s = self.limits.travel_trip_m
             if self.x_m > s or self.x_m < -s:
                 return (f"position {self.x_m:.6g} m is still outside the soft travel limit +-{s:.6g} m "
                         f"(soft_travel_m + travel_margin_m)")

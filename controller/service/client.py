@@ -322,11 +322,10 @@ class Client:
             print(np.abs(tr["e"]).max())
 
         ServiceTimeout if t_to_s is not reached within timeout_s of wall time."""
-        self.open_subscription(("tlm",))
         batches: list[Batch] = []
         gaps = 0
         deadline = time.monotonic() + timeout_s
-        for b in self.subscribe(("tlm",), timeout_s=max(0.0, deadline - time.monotonic())):
+        for b in self.subscribe(("tlm",), timeout_s=timeout_s):
             if not isinstance(b, Batch):
                 continue
             if b.t[-1] >= t_from_s:

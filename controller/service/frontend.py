@@ -518,7 +518,8 @@ def _not_estop(frames: list[Any]) -> bool:
 def warm_up() -> None:
     """Import and run once, before serving, what a first request would otherwise pay
     for while every client waits: the trajectory spline imports scipy.interpolate
-    (0.3-3 s on this VM, 28 s seen under load) and its first call costs as much again."""
+    (1.2 s on this VM when quiet, 3.5 s under the CI's load, 28 s seen by a review)
+    before its first call; a warm 100k-point spline then takes ~32-40 ms."""
     import numpy as np
     spline_coefficients(np.zeros(4))
 
