@@ -168,7 +168,8 @@ _SECTIONS = {"loop": LoopSection, "rt": RtSection, "limits": Limits, "commands":
 def from_mapping(data: dict[str, Any], where: str = "<config>", base_dir: str = ".") -> DeployConfig:
     unknown = sorted(set(data) - set(_SECTIONS) - {"hw"})
     if unknown:
-        raise ConfigError(f"{where}: unknown section [{unknown[0]}]; known sections: {', '.join(_SECTIONS)}")
+        raise ConfigError(f"{where}: unknown section [{unknown[0]}]{cfg.did_you_mean(unknown[0], [*_SECTIONS, 'hw'])}; "
+                          f"known sections: {', '.join(_SECTIONS)}, hw")
     parts: dict[str, Any] = {}
     for name, cls in _SECTIONS.items():
         parts[name] = cfg.from_mapping(cls, data.get(name, {}), f"{where} [{name}]")

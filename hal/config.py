@@ -10,6 +10,7 @@ failure. Nested dataclasses, lists of floats and `X | None` are supported.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 import types
@@ -112,11 +113,18 @@ def path_in_file(path: str, base_dir: str | Path) -> str:
     return str(p if p.is_absolute() else Path(base_dir) / p)
 
 
+def did_you_mean(name: str, known: Any) -> str:
+    """' (did you mean 'x'?)' for a misspelt key or section, '' when nothing is close."""
+    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def _refuse_unknown(fields: dict[str, Any], keys: Any, where: str, prefix: str) -> None:
     unknown = sorted(set(keys) - set(fields))
     if unknown:
         raise ConfigError(
-            f"{where}: unknown key '{prefix}{unknown[0]}'" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
+            f"{where}: unknown key '{prefix}{unknown[0]}'{did_you_mean(unknown[0], fields)}"
+            + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
             + f"; known keys: {', '.join(sorted(fields))}"
         )
 

@@ -56,9 +56,19 @@ def test_bad_values_name_the_file_and_the_key(tmp_path, old, new, key):
     assert str(p) in msg and key in msg
 
 
+def test_a_misspelt_key_names_the_one_meant(tmp_path):
+    p = write(tmp_path, SIM.replace("[zmq]", "[zmq]\nbatch_tics = 10", 1))
+    with pytest.raises(ConfigError, match=r"unknown key 'batch_tics' \(did you mean 'batch_ticks'\?\)"):
+        dc.load(p)
+    p = write(tmp_path, SIM.replace("[zmq]", "[zmq]\nfrobnicate = 10", 1))   # nothing close: no guess
+    with pytest.raises(ConfigError) as ei:
+        dc.load(p)
+    assert "unknown key 'frobnicate'" in str(ei.value) and "did you mean" not in str(ei.value)
+
+
 def test_unknown_section_and_missing_file(tmp_path):
     p = write(tmp_path, SIM + "\n[zmqq]\nx = 1\n")
-    with pytest.raises(ConfigError, match=r"unknown section \[zmqq\]"):
+    with pytest.raises(ConfigError, match=r"unknown section \[zmqq\] \(did you mean 'zmq'\?\)"):
         dc.load(p)
     with pytest.raises(ConfigError, match="no such config file"):
         dc.load(tmp_path / "nope.toml")
