@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "delay_periods on sim, 1 on hw")
     p.add_argument("--max-overrun-fraction", type=fraction, default=0.03,
                    help="with --config: refuse to build a design if more than this share of ticks overran")
+    p.add_argument("--max-stale-fraction", type=fraction, default=0.05,
+                   help="with --config: refuse to build a design if more than this share of the positions were "
+                        "the interferometer's last good one (bad frames within its bad_frame_tolerance)")
 
 
 def _source() -> str:
@@ -92,7 +95,7 @@ def run_design(args: argparse.Namespace) -> session.Result:
         result = session.on_deployment(
             dep, _pulse(args), _choices(args), _source(), stage=stage, backend=args.backend,
             delay_periods=args.delay_periods, max_overrun_fraction=args.max_overrun_fraction,
-            announce=lambda text: print(f"nctf design: {text}", file=sys.stderr, flush=True))
+            max_stale_fraction=args.max_stale_fraction, announce=lambda text: print(f"nctf design: {text}", file=sys.stderr, flush=True))
         result[1]["config"] = str(args.config)
         return result
     if args.backend not in (None, "sim"):

@@ -10,7 +10,8 @@ I/O. The applied current of the record is the written command delayed by
 `delay_periods` (the z^-1 of eq. 3). Overruns follow the service's policy (skip missed
 periods, never burst); the samples of skipped ticks are filled by interpolation after
 the run, and a record with more than `max_overrun_fraction` of its ticks skipped is
-refused (its timing would be distorted). A tick whose position is not a measurement
+refused (its timing would be distorted). A late first wake-up is not a skip: nothing
+has been written yet, and the record starts at the first tick that ran. A tick whose position is not a measurement
 (`axis.stale`: a bad frame within the driver's tolerance, the last good position
 returned) is a missing sample too, interpolated the same way, and more than
 `max_stale_fraction` of them refuse the record.
@@ -169,6 +170,10 @@ def run_open_loop(axis: Axis, plan: PulsePlan, period_s: float, limits: Limits, 
                 break
             deadline = t0 + k * T
             now = wait(deadline)
+            if ran == 0 and now - deadline >= T:
+                # the first wake-up came late: nothing is written yet and the stage is at
+                # rest, so the record starts now (no tick of the pulse is lost to it)
+                t0 = deadline = now
             if now - deadline >= T:            # the whole period has passed: skip, do not burst
                 k_run, n_skip = schedule(k, now, t0, T)      # the service's overrun policy
                 overruns += 1

@@ -85,7 +85,7 @@ def on_sim(stage: StageParams, pulse: Pulse, choices: Choices, source: str, *, p
 
 def on_deployment(dep: Any, pulse: Pulse, choices: Choices, source: str, *, stage: StageParams | None = None,
                   backend: str | None = None, delay_periods: int | None = None, max_overrun_fraction: float = 0.03,
-                  announce: Callable[[str], None] = lambda text: None) -> Result:
+                  max_stale_fraction: float = 0.05, announce: Callable[[str], None] = lambda text: None) -> Result:
     """Step I on the backend of a deployment (controller.deploy_config.DeployConfig),
     built as the service builds it, under the real-time clock at its period and with its
     supervisor limits; then II-IV. `stage` gives the nominal plant for sizing the pulse
@@ -123,7 +123,7 @@ def on_deployment(dep: Any, pulse: Pulse, choices: Choices, source: str, *, stag
             rec = run_open_loop(axis, plan, period_s, limits, clock=RtClock(rt.spin_s), delay_periods=delay, rt=rt,
                                 overrun_fault_count=rt.overrun_fault_count, overrun_window_s=rt.overrun_window_s,
                                 overrun_fault=rt.overrun_fault, max_overrun_fraction=max_overrun_fraction,
-                                start_m=start_m, stop=stop)
+                                max_stale_fraction=max_stale_fraction, start_m=start_m, stop=stop)
         finally:
             axis.close()
     design, info = _design(rec.t_s, rec.x_m, rec.applied_a, choices, source, rec.measured, plan, dep_backend)
