@@ -10,6 +10,7 @@ selector loop owns the clock and the transports, so these are testable without I
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -52,6 +53,84 @@ class Faults:
             setattr(self, fld.name, fld.default)
 
 
+class SyncGrid:
+    """The instants a real board would latch its count at, from the SYNCs this emulator
+    hears. The master triggers the board and sends SYNC at its deadlines t0 + k T; this
+    single-threaded Python process hears them late, by a varying amount: tens of us on
+    a quiet machine, up to the driver's frame timeout and beyond when the machine is
+    starved (2026-12-18: the board sampled when it heard, up to a period off, at 30 mm/s
+    jumps of 10 um that the design tool rightly refused). The board samples on the
+    master's lattice instead, as a real one latches at the trigger.
+
+    The lattice's phase is where most of the last `WINDOW` SYNCs were heard: the
+    earliest offset of the densest `CLUSTER` x T window of their offsets from it,
+    taken round the period (a SYNC heard more than half a period late looks early, so
+    neither the earliest offset nor a quantile would do); the late ones spread thin. It starts again at the first SYNC after
+    `RESTART_S` without one (a new run of the master, at its own phase). A trigger is
+    sampled at the last lattice instant at or before it was heard, up to a quarter
+    period before (the trigger goes out just before the SYNC), so one heard late is
+    sampled when it was sent."""
+
+    RESTART_S = 0.1
+    WINDOW = 64
+    CLUSTER = 0.125
+
+    def __init__(self) -> None:
+        self.anchor_s = math.nan     # one lattice instant
+        self.period_s = 0.0
+        self.last_heard_s = -math.inf
+        self._off = [0.0] * self.WINDOW
+        self._n = 0
+
+    def note(self, now: float, period_s: float) -> None:
+        """A SYNC heard at `now`; `period_s` from 0x1006 (0: no lattice)."""
+        if period_s <= 0.0 or period_s != self.period_s or now - self.last_heard_s > self.RESTART_S \
+                or self.anchor_s != self.anchor_s:
+            self.anchor_s = now
+            self._n = 0
+        self.last_heard_s = now
+        self.period_s = T = period_s
+        if T <= 0.0:
+            return
+        a = self.anchor_s
+        off = now - (a + round((now - a) / T) * T)
+        w = self.WINDOW
+        self._off[self._n % w] = off
+        self._n += 1
+        if self._n >= 8 and self._n % 8 == 0:          # every 8 SYNCs
+            m = min(self._n, w)
+            q = _densest_start(sorted(self._off[:m]), T, self.CLUSTER * T)
+            if q != 0.0:
+                self.anchor_s = a + q
+                for j in range(m):
+                    self._off[j] = (self._off[j] - q + 0.5 * T) % T - 0.5 * T
+
+    def instant(self, now: float) -> float:
+        """The sample instant of a trigger heard at `now` (`now` itself without a
+        lattice, or long after the last SYNC)."""
+        T = self.period_s
+        if T <= 0.0 or self.anchor_s != self.anchor_s or now - self.last_heard_s > self.RESTART_S:
+            return now
+        a = self.anchor_s
+        return a + math.floor((now - a + 0.25 * T) / T) * T
+
+
+def _densest_start(offsets: list[float], period_s: float, width_s: float) -> float:
+    """The smallest offset of the `width_s` window, round the period, that holds the
+    most of the sorted `offsets` (in [-period/2, period/2))."""
+    n = len(offsets)
+    ext = offsets + [o + period_s for o in offsets]
+    best, best_i, j = 0, 0, 0
+    for i in range(n):
+        if j < i:
+            j = i
+        while j < i + n and ext[j] - ext[i] < width_s:
+            j += 1
+        if j - i > best:
+            best, best_i = j - i, i
+    return offsets[best_i]
+
+
 class InterferometerBoard:
     """Answers the request bytes of docs/devices.md from the plant's interferometer count."""
 
@@ -67,6 +146,7 @@ class InterferometerBoard:
         self.referenced = False
         self.frames_sent = 0
         self.triggers = 0
+        self.grid = SyncGrid()
 
     def on_bytes(self, data: bytes, now: float) -> None:
         for b in data:
@@ -84,36 +164,10 @@ class InterferometerBoard:
                     self._emit((self.identity + "\n").encode("ascii"), 0.0)
             # anything else: ignored, as the board does
 
-    #: the grid of sample instants follows the master's SYNCs within this much
-    SYNC_GRID_TOLERANCE_S = 150e-6
-
     def note_sync(self, now: float, period_s: float) -> None:
-        """The drive heard a SYNC (the driver sends it at the trigger's instant). The
-        master sends SYNCs on a period grid; this single-threaded Python emulator hears
-        them (and the trigger) up to ~200 us late and by a varying amount, which at
-        30 mm/s would move each sample by up to ~6 um. So the board keeps the grid: the
-        instant of this SYNC is the previous one plus whole periods, unless it is more
-        than SYNC_GRID_TOLERANCE_S off (a restart, a stall: the grid starts again here);
-        a trigger served before the next SYNC is sampled at that instant (the plant's
-        position extrapolated back with its velocity), as a real board latches the count
-        at the trigger."""
-        g = getattr(self, "_grid_s", None)
-        t_sync = now
-        if g is not None and period_s > 0.0:
-            t = g + max(1, round((now - g) / period_s)) * period_s
-            if 0.0 <= now - t < self.SYNC_GRID_TOLERANCE_S:
-                t_sync = t
-        self._grid_s = t_sync
-        self._grid_period_s = period_s
-
-    def _grid_instant(self, now: float) -> float:
-        """The grid instant nearest `now` (now itself without a grid or far off it)."""
-        g = getattr(self, "_grid_s", None)
-        T = getattr(self, "_grid_period_s", 0.0)
-        if g is None or T <= 0.0:
-            return now
-        t = g + round((now - g) / T) * T
-        return t if abs(now - t) < self.SYNC_GRID_TOLERANCE_S else now
+        """The drive heard a SYNC (the driver sends it at the trigger's instant): the
+        board's grid of sample instants follows it (SyncGrid)."""
+        self.grid.note(now, period_s)
 
     def _frame(self, now: float) -> None:
         flt = self.faults
@@ -121,7 +175,7 @@ class InterferometerBoard:
             return
         self._sync(now)
         plant = self.plant
-        back_m = plant.velocity_m_per_s * (now - self._grid_instant(now))   # to the grid instant
+        back_m = plant.velocity_m_per_s * (now - self.grid.instant(now))   # to the grid instant
         plant.position_m -= back_m
         count = plant.count() - self.zero_count
         plant.position_m += back_m

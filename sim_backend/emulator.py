@@ -105,7 +105,8 @@ class Emulator:
         self.drive = CanopenDrive(plant, self.faults, cfg.node_id, params, cfg.eds or str(DEFAULT_EDS),
                                   self._sync, self._emit_can, boot_delay_s=cfg.boot_delay_s,
                                   overcurrent_trip_a=cfg.overcurrent_trip_a)
-        self.drive.sync_listener = self.board.note_sync    # the trigger's instant (devices.py)
+        self.drive.sync_listener = self._sync_heard         # the trigger's instant (devices.py)
+        self._can_rx_s = 0.0
         self.drive.power_on(time.monotonic())
         self._can_clients: list[SocketcandClient] = []
         self._ctl_clients: dict[socket.socket, str] = {}
@@ -214,7 +215,14 @@ class Emulator:
     # -- inputs --------------------------------------------------------------------------------------
     def _on_can_frame(self, client: SocketcandClient, cob: int, data: bytes) -> None:
         self._bus_out(cob, data, sender=client)        # other listeners on the bus see it too
+        self._can_rx_s = client.rx_s
         self.drive.on_frame(cob, data, time.monotonic())
+
+    def _sync_heard(self, now: float, period_s: float) -> None:
+        """The drive heard a SYNC: the board's lattice takes the instant it reached this
+        host (the kernel's stamp), not `now`, when this process got round to it."""
+        stamp = self._can_rx_s
+        self.board.note_sync(stamp if 0.0 < stamp <= now else now, period_s)
 
     def _handle(self, key: selectors.SelectorKey) -> None:
         tag = key.data

@@ -11,8 +11,15 @@ No emulated-stage logic here: the emulator's selector loop calls these classes.
 from __future__ import annotations
 
 import socket
+import struct
+import sys
 import time
 from typing import Callable
+
+#: the kernel's receive time of each read (SO_TIMESTAMPNS; its cmsg has the same number)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_STAMPS = sys.platform.startswith("linux")
+_ANC_BYTES = socket.CMSG_SPACE(16) if _STAMPS else 0
 
 
 def format_frame(cob_id: int, data: bytes, timestamp_s: float | None = None) -> bytes:
@@ -48,6 +55,17 @@ class SocketcandClient:
         self.opened = False
         self.closed = False
         self._buf = ""
+        #: when the bytes of the last read reached this host (time.monotonic() seconds): the
+        #: kernel's stamp of the last segment read, not the moment this process read it
+        #: (it may have been descheduled for ms meanwhile); the read's own time without one
+        self.rx_s = 0.0
+        self._stamped = False
+        if _STAMPS:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except OSError:
+                pass
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(1.0)
         self._send(b"< hi >")
@@ -71,10 +89,19 @@ class SocketcandClient:
             self._send(format_frame(cob_id, data))
 
     def on_readable(self) -> None:
+        anc: list = []
         try:
-            chunk = self.sock.recv(4096)
+            if self._stamped:
+                chunk, anc, _, _ = self.sock.recvmsg(4096, _ANC_BYTES)
+            else:
+                chunk = self.sock.recv(4096)
         except OSError:
             chunk = b""
+        self.rx_s = time.monotonic()
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, ns = struct.unpack_from("qq", raw)
+                self.rx_s = sec + ns * 1e-9 - (time.time() - time.monotonic())   # realtime -> monotonic
         if not chunk:
             self.closed = True          # EOF: the owner drops it
             return

@@ -520,3 +520,81 @@ def test_nctf_drive_reset_clears_a_latched_fault_once_its_cause_is_gone(emu):
     assert st["drive_state"] != "operation enabled" and st["applied_current_a"] == 0.0   # left disabled
     amp.configure(PERIOD_S)                                          # and the start-up takes it now
     amp.close()
+
+
+# -- the board's sample instants (sim_backend.devices.SyncGrid) ---------------------------------
+def test_the_board_samples_on_the_masters_lattice_however_late_it_hears():
+    """SYNCs sent at t0 + k T + 20 us, heard 0-350 us late (a third of them more than half
+    a period late, which look early), now and then not at all: the lattice keeps the
+    phase of the earliest (within 2 us), and a trigger heard up to 250 us after its
+    SYNC is sampled at its own tick's instant, never the next one's. Before 2026-12-18
+    the board took the nearest lattice instant within 150 us or else the moment it
+    heard: a period off now and then, and `nctf design` refused the record."""
+    from sim_backend.devices import SyncGrid
+    import random
+    rng = random.Random(3)
+    T, t0 = 400e-6, 100.0
+    g = SyncGrid()
+    for k in range(2000):
+        if rng.random() < 0.1:
+            continue                                   # a skipped tick: no SYNC
+        late = rng.uniform(0.0, 350e-6) if rng.random() < 0.6 else rng.uniform(0.0, 30e-6)
+        g.note(t0 + k * T + 20e-6 + late, T)
+    phase = (g.anchor_s - t0) % T
+    assert phase == pytest.approx(20e-6, abs=2e-6)
+    for k in range(2000, 2100):
+        heard = t0 + k * T + rng.uniform(-60e-6, 250e-6)
+        assert g.instant(heard) == pytest.approx(t0 + k * T + g_phase(g, t0, T), abs=1e-9)
+    # no SYNC for longer than RESTART_S: the moment of hearing (no lattice) ...
+    quiet = t0 + 2100 * T + 2 * SyncGrid.RESTART_S
+    assert g.instant(quiet) == quiet
+    # ... and the next run's SYNCs start a lattice at their own phase
+    t1 = quiet + 0.01 + 150e-6
+    for k in range(200):
+        g.note(t1 + k * T + rng.uniform(0.0, 20e-6), T)
+    assert (g.anchor_s - t1) % T == pytest.approx(0.0, abs=2e-6) or (g.anchor_s - t1) % T == pytest.approx(T, abs=2e-6)
+    assert SyncGrid().instant(5.0) == 5.0                # never a SYNC
+
+
+def g_phase(g, t0: float, T: float) -> float:
+    return (g.anchor_s - t0) % T
+
+
+def test_the_can_server_stamps_when_frames_arrived_not_when_it_read_them():
+    """The emulator hears a SYNC late when it is descheduled; the kernel's receive stamp
+    (SO_TIMESTAMPNS) of the last segment read says when it came. Frames sent 2 ms apart,
+    read 50 ms later: rx_s is the last one's arrival, not the read."""
+    from sim_backend.socketcand_server import SocketcandClient
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    c = socket.create_connection(srv.getsockname())
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)       # as python-can's tcp_tune
+    s, _ = srv.accept()
+    heard = []
+    try:
+        cl = SocketcandClient(s, "can0", lambda client, cob, data: heard.append((cob, client.rx_s)))
+        assert c.recv(100) == b"< hi >"
+        for msg in (b"< open can0 >", b"< rawmode >"):
+            c.sendall(msg)
+            time.sleep(0.01)
+            cl.on_readable()
+            assert c.recv(100) == b"< ok >"
+        sent = []
+        for _ in range(3):
+            sent.append(time.monotonic())
+            c.sendall(b"< send 080 0 >")
+            time.sleep(0.002)
+        time.sleep(0.05)
+        read_at = time.monotonic()
+        cl.on_readable()
+        assert [cob for cob, _ in heard] == [0x080] * 3
+        rx = heard[-1][1]
+        if sys.platform.startswith("linux"):
+            assert sent[-1] < rx < read_at - 0.03, (rx - sent[-1], read_at - rx)
+        else:
+            assert rx >= read_at
+    finally:
+        c.close()
+        s.close()
+        srv.close()
