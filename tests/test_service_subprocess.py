@@ -388,17 +388,35 @@ def test_pinned_core_has_its_cpu_to_itself(tmp_path):
         assert srv.stop() == 0
 
 
-@pytest.mark.parametrize("delay_s", [0.6, 1.2, 2.0])
-def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, delay_s):
+def _sigint_as_from_a_terminal() -> None:
+    """A command typed at a shell prompt starts with SIGINT at its default; this test
+    process may have it ignored (started in the background by a shell without job
+    control, as a CI job can be), and a child inherits that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _sigint_as_in_the_background() -> None:
+    """`nctf serve &` in a script: the shell starts it with SIGINT ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("delay_s, start", [(0.6, _sigint_as_from_a_terminal), (1.2, _sigint_as_from_a_terminal),
+                                            (2.0, _sigint_as_from_a_terminal), (0.6, _sigint_as_in_the_background)],
+                         ids=["0.6", "1.2", "2.0", "0.6-sigint-ignored-at-start"])
+def test_a_ctrl_c_during_start_up_stops_cleanly_without_a_traceback(tmp_path, delay_s, start):
     """Ctrl-C reaches the whole process group, also while the processes still import
     (a review got KeyboardInterrupt tracebacks in the first ~1.2 s): a clean exit (0 for
     a stop by signal, 130 if the launcher itself was still starting), no traceback, no
     process left. (Not at 0.1 s: there the launcher's interpreter is still in its own
     start-up, where a SIGINT can end it with Python's "init_import_site" fatal error,
-    before any code of ours runs.)"""
+    before any code of ours runs.) Also when it started with SIGINT ignored, as a
+    background job of a script does: the service stops on SIGINT once started, so it
+    does in its first second too (a CI run started in the background lost this one
+    at 0.6 s and served on)."""
     proc = subprocess.Popen(NCTF + ["serve", "--config", str(sim_config(tmp_path)), "--command", "tcp://127.0.0.1:*",
                                     "--telemetry", "tcp://127.0.0.1:*", "--log-file", str(tmp_path / "serve.log")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=start)
     try:
         time.sleep(delay_s)
         os.killpg(proc.pid, signal.SIGINT)
@@ -458,3 +476,21 @@ def test_a_ctrl_c_an_import_swallowed_still_stops_serve_before_anything_starts(t
     except KeyboardInterrupt:
         pass                                             # what a bare `except:` in an import does
     assert cli.interrupted()
+
+
+def test_the_command_line_takes_sigint_also_when_it_came_ignored(monkeypatch, capsys):
+    """A shell without job control starts background commands with SIGINT ignored, and
+    Python keeps it so; `nctf` installs its handler all the same (the launcher and
+    `nctf design` install theirs once started: a Ctrl-C in the first second of a
+    background `nctf serve` was otherwise lost, one a second later honoured). A handler
+    of someone else's (an embedding program's) is left alone."""
+    import tools.cli as cli
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        for inherited, ours in ((signal.SIG_IGN, True), (signal.default_int_handler, True), (lambda *a: None, False)):
+            signal.signal(signal.SIGINT, inherited)
+            assert cli.main(["--help"]) == 0
+            assert (signal.getsignal(signal.SIGINT) is cli._on_sigint) == ours, inherited
+    finally:
+        signal.signal(signal.SIGINT, before)
+    capsys.readouterr()

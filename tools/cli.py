@@ -47,8 +47,14 @@ def interrupted() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     import signal
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _on_sigint)   # the same behaviour, remembered
+    if signal.getsignal(signal.SIGINT) in (signal.default_int_handler, signal.SIG_IGN):
+        # the same behaviour, remembered. Also when SIGINT came ignored: a shell without
+        # job control starts background commands so (`nctf serve &` in a script, a CI
+        # job), Python then leaves it ignored, and the launcher and `nctf design` install
+        # their own SIGINT handlers anyway once started: a Ctrl-C in the first second was
+        # lost while one a second later stopped the service (a CI run: a service left
+        # serving after a SIGINT at 0.6 s; the likely cause of the earlier one at 0.1 s)
+        signal.signal(signal.SIGINT, _on_sigint)
     try:
         return _main(argv)
     except KeyboardInterrupt:                      # Ctrl-C before the command set its own handlers
