@@ -49,11 +49,70 @@ def _timing(tr: dict[str, np.ndarray]) -> dict[str, float]:
             "compute_p99_us": float(np.percentile(comp, 99)), "compute_max_us": float(comp.max())}
 
 
-def run(args: argparse.Namespace) -> int:
-    from controller.service.client import Client
+def _experiments(c: Any, out: Path, results: dict[str, Any]) -> None:
+    """Step, move, sine on a connected client; their metrics into `results`."""
     from controller.study.metrics import sine_metrics, step_metrics
     from tools.plot import plot
     from tools.record import save
+
+    if not c.wait_subscribed(10.0):
+        raise RuntimeError("no telemetry from the service")
+    c.enable()
+    st = c.status()
+    x0 = st["x"]
+    print(f"enabled: controller {st['controller']}, x = {x0 * 1e9:.1f} nm")
+    # -- 1 mm step (the paper's positioning experiment) ------------------------------
+    target = x0 + 1e-3
+    rep = c.step(target)
+    # the records are cut on the loop's own clock (t0 of the reply): on a loaded
+    # machine the telemetry arrives late, never short
+    tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 2.2)
+    t_step = rep["t0"]
+    sm = step_metrics(tr["t"], tr["xr"], tr["x"], t_step, x0, target)
+    save(out / "step.npz", tr, gaps, 0, 400e-6, kind="step", t_step=t_step, target=target)
+    plot(out / "step.npz", title="1 mm step, AR-CM (nctf serve, sim backend)")
+    results["step"] = {**sm, "gaps": gaps, "timing": _timing(tr)}
+    # -- 2 mm move, 10 mm/s, 0.5 m/s^2 (issue 14), the deployment's feedforward setting ---
+    back = c.move_to(x0, 5e-3, 0.05)
+    c.trace(back["t0"], back["t0"] + 1.0)
+    rep = c.move_to(x0 + 2e-3, 10e-3, 0.5)
+    tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 1.2)
+    mm = step_metrics(tr["t"], tr["xr"], tr["x"], rep["t0"], x0, x0 + 2e-3)
+    after = tr["t"] >= rep["t0"]
+    ff_on = bool(c.status()["feedforward"])
+    save(out / "move.npz", tr, gaps, 0, 400e-6, kind="step", t_step=rep["t0"], target=x0 + 2e-3)
+    plot(out / "move.npz", title=f"2 mm move, 10 mm/s, AR-CM {'+ feedforward' if ff_on else ''} (nctf serve)")
+    results["move"] = {**mm, "max_err_m": float(np.max(np.abs(tr["e"][after]))), "feedforward": ff_on,
+                       "gaps": gaps, "timing": _timing(tr)}
+    # -- 1 mm / 0.5 Hz sine (the tracking experiment) --------------------------------
+    back = c.move_to(x0, 5e-3, 0.05)
+    c.trace(back["t0"], back["t0"] + 1.0)
+    rep = c.sine(1e-3, 0.5, cycles=3, offset_m=x0)
+    tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 6.2)
+    qm = sine_metrics(tr["t"], tr["xr"], tr["x"], 0.5, rep["t0"])
+    save(out / "sine.npz", tr, gaps, 0, 400e-6, kind="sine", t0=rep["t0"], amplitude=1e-3, frequency=0.5)
+    plot(out / "sine.npz", title="1 mm / 0.5 Hz sine, AR-CM (nctf serve, sim backend)")
+    results["sine"] = {**qm, "gaps": gaps, "timing": _timing(tr)}
+    st = c.status()
+    results["status"] = {k: st[k] for k in ("state", "overruns", "skipped_ticks", "late_max_s",
+                                            "compute_max_s", "batches_sent", "batches_dropped", "rt")}
+    c.disable()
+
+
+def _fault_said(c: Any) -> str:
+    """'; the service faulted: NAME (detail)' when it is in fault, else ''."""
+    try:
+        st = c.status()
+    except Exception:  # noqa: BLE001 - the demo's own error is the one to report
+        return ""
+    if st.get("state") != "fault":
+        return ""
+    return f"; the service faulted: {st.get('fault')} ({st.get('fault_detail') or 'no detail'})"
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.service.client import Client, ServiceError
+    from hal.errors import NctfError
 
     out = Path(getattr(args, "out", None) or "out/demo")
     config = getattr(args, "config", None) or "sim"
@@ -65,48 +124,10 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {}
     try:
         with Client(ep["command"], ep["telemetry"], timeout_s=5.0) as c:
-            if not c.wait_subscribed(10.0):
-                raise RuntimeError("no telemetry from the service")
-            c.enable()
-            st = c.status()
-            x0 = st["x"]
-            print(f"enabled: controller {st['controller']}, x = {x0 * 1e9:.1f} nm")
-            # -- 1 mm step (the paper's positioning experiment) ------------------------------
-            target = x0 + 1e-3
-            rep = c.step(target)
-            # the records are cut on the loop's own clock (t0 of the reply): on a loaded
-            # machine the telemetry arrives late, never short
-            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 2.2)
-            t_step = rep["t0"]
-            sm = step_metrics(tr["t"], tr["xr"], tr["x"], t_step, x0, target)
-            save(out / "step.npz", tr, gaps, 0, 400e-6, kind="step", t_step=t_step, target=target)
-            plot(out / "step.npz", title="1 mm step, AR-CM (nctf serve, sim backend)")
-            results["step"] = {**sm, "gaps": gaps, "timing": _timing(tr)}
-            # -- 2 mm move, 10 mm/s, 0.5 m/s^2 (issue 14), the deployment's feedforward setting ---
-            back = c.move_to(x0, 5e-3, 0.05)
-            c.trace(back["t0"], back["t0"] + 1.0)
-            rep = c.move_to(x0 + 2e-3, 10e-3, 0.5)
-            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 1.2)
-            mm = step_metrics(tr["t"], tr["xr"], tr["x"], rep["t0"], x0, x0 + 2e-3)
-            after = tr["t"] >= rep["t0"]
-            ff_on = bool(c.status()["feedforward"])
-            save(out / "move.npz", tr, gaps, 0, 400e-6, kind="step", t_step=rep["t0"], target=x0 + 2e-3)
-            plot(out / "move.npz", title=f"2 mm move, 10 mm/s, AR-CM {'+ feedforward' if ff_on else ''} (nctf serve)")
-            results["move"] = {**mm, "max_err_m": float(np.max(np.abs(tr["e"][after]))), "feedforward": ff_on,
-                               "gaps": gaps, "timing": _timing(tr)}
-            # -- 1 mm / 0.5 Hz sine (the tracking experiment) --------------------------------
-            back = c.move_to(x0, 5e-3, 0.05)
-            c.trace(back["t0"], back["t0"] + 1.0)
-            rep = c.sine(1e-3, 0.5, cycles=3, offset_m=x0)
-            tr, gaps = c.trace(rep["t0"] - 0.01, rep["t0"] + 6.2)
-            qm = sine_metrics(tr["t"], tr["xr"], tr["x"], 0.5, rep["t0"])
-            save(out / "sine.npz", tr, gaps, 0, 400e-6, kind="sine", t0=rep["t0"], amplitude=1e-3, frequency=0.5)
-            plot(out / "sine.npz", title="1 mm / 0.5 Hz sine, AR-CM (nctf serve, sim backend)")
-            results["sine"] = {**qm, "gaps": gaps, "timing": _timing(tr)}
-            st = c.status()
-            results["status"] = {k: st[k] for k in ("state", "overruns", "skipped_ticks", "late_max_s",
-                                                    "compute_max_s", "batches_sent", "batches_dropped", "rt")}
-            c.disable()
+            try:
+                _experiments(c, out, results)
+            except ServiceError as exc:       # why the service refused: a fault names itself
+                raise NctfError(f"{exc}{_fault_said(c)}; the service's log: {log}") from None
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
