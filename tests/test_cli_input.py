@@ -92,3 +92,24 @@ def test_plot_says_what_a_file_is_not(tmp_path):
     r = nctf("plot", str(tmp_path / "missing.npz"))
     assert r.returncode == 2 and "missing.npz" in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("*.png"))
+
+
+def test_the_demo_says_which_fault_stopped_it():
+    """`nctf demo` refused by a faulted service names the fault and its detail (the words
+    tests/test_installed.py MACHINE_FAULTS look for); nothing when not in fault, or when
+    the status cannot be had."""
+    from tools.service_demo import _fault_said
+
+    class Svc:
+        def __init__(self, st):
+            self.st = st
+
+        def status(self):
+            if self.st is None:
+                raise OSError("gone")
+            return self.st
+
+    said = _fault_said(Svc({"state": "fault", "fault": "stall", "fault_detail": "loop stalled 140.0 ms"}))
+    assert said == "; the service faulted: stall (loop stalled 140.0 ms)"
+    assert _fault_said(Svc({"state": "active", "fault": "none"})) == ""
+    assert _fault_said(Svc(None)) == ""

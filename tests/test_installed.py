@@ -101,9 +101,24 @@ def test_serve_with_the_bundled_config(installed) -> None:
     assert any(ev.get("event") == "design" and ev.get("source") == "file" for ev in events), events[:5]
 
 
+#: faults of the machine, not of the code: the loop woke more than max_stall_s late, or
+#: overran more than overrun_fault_count times in a window (the service's right answer
+#: on a starved machine; the demo says which, tools/service_demo.py)
+MACHINE_FAULTS = ("the service faulted: stall", "the service faulted: overrun")
+
+
 def test_demo(installed) -> None:
+    """The main job, installed. A CI run on a busy VM ended it with a fault after the
+    step ("'move' needs state active, state is fault", 2026-12-18, which fault it did
+    not say then); the demo now names it, and a fault of the machine (MACHINE_FAULTS)
+    gets one more run, as a user would give it. Any other fault fails at once."""
     venv, work, env = installed
-    r = _run([str(venv / "bin" / "nctf"), "demo", "--out", "demo"], work, env, 240)
+    cmd = [str(venv / "bin" / "nctf"), "demo", "--out", "demo"]
+    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=240)
+    if r.returncode != 0 and any(m in r.stderr for m in MACHINE_FAULTS):
+        print(f"\nnctf demo, first run: {r.stderr.strip()[-500:]}; running it again")
+        r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, f"{' '.join(cmd)} -> {r.returncode}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     assert "1 mm step:" in r.stdout and "1 mm sine:" in r.stdout
     assert (work / "demo" / "step.png").is_file()
 
