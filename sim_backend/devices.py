@@ -65,11 +65,13 @@ class SyncGrid:
     The lattice's phase is where most of the last `WINDOW` SYNCs were heard: the
     earliest offset of the densest `CLUSTER` x T window of their offsets from it,
     taken round the period (a SYNC heard more than half a period late looks early, so
-    neither the earliest offset nor a quantile would do); the late ones spread thin. It starts again at the first SYNC after
-    `RESTART_S` without one (a new run of the master, at its own phase). A trigger is
-    sampled at the last lattice instant at or before it was heard, up to a quarter
-    period before (the trigger goes out just before the SYNC), so one heard late is
-    sampled when it was sent."""
+    neither the earliest offset nor a quantile would do); the late ones spread thin.
+    It starts again at the first SYNC after `RESTART_S` without one (a new run of the
+    master, at its own phase). A trigger is sampled at the last lattice instant at or
+    before it was heard, up to a quarter period before (the trigger goes out just
+    before the SYNC), so one heard late is sampled when it was sent. The emulator
+    passes each SYNC's kernel receive stamp (SocketcandClient.rx_s), not the moment
+    it read it."""
 
     RESTART_S = 0.1
     WINDOW = 64

@@ -11,10 +11,10 @@ I/O. The applied current of the record is the written command delayed by
 periods, never burst); the samples of skipped ticks are filled by interpolation after
 the run, and a record with more than `max_overrun_fraction` of its ticks skipped is
 refused (its timing would be distorted). A late first wake-up is not a skip: nothing
-has been written yet, and the record starts at the first tick that ran. A tick whose position is not a measurement
-(`axis.stale`: a bad frame within the driver's tolerance, the last good position
-returned) is a missing sample too, interpolated the same way, and more than
-`max_stale_fraction` of them refuse the record.
+has been written yet, and the record starts at the first tick that ran. A tick whose
+position is not a measurement (`axis.stale`: a bad frame within the driver's
+tolerance, the last good position returned) is a missing sample too, interpolated the
+same way, and more than `max_stale_fraction` of them refuse the record.
 """
 
 from __future__ import annotations
