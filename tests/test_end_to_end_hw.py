@@ -435,5 +435,7 @@ def test_a_killed_service_leaves_the_drive_disabled_by_its_watchdog(stack):
         # the front-end reports the lost core and `nctf serve` exits non-zero (128 + SIGKILL)
         assert stack["svc"].wait(20) == 128 + signal.SIGKILL
         assert stack["log"].find("core_lost") is not None
+        ended = stack["log"].find("core_exited")             # an end nobody asked for: at error level
+        assert ended["exit_code"] == 128 + signal.SIGKILL and ended["level"] == "error", ended
     finally:
         c.close()

@@ -52,8 +52,8 @@ class Launcher:
         self.restarts: list[float] = []
 
     # -- logging (a few lines, the launcher's own) -------------------------------------------
-    def _log(self, event: str, **kw: Any) -> None:
-        line = json.dumps({"event": event, "process": "launcher", "level": "info", **kw})
+    def _log(self, event: str, level: str = "info", **kw: Any) -> None:
+        line = json.dumps({"event": event, "process": "launcher", "level": level, **kw})
         if self.log_file:
             with open(self.log_file, "a", encoding="utf-8") as f:
                 f.write(line + "\n")
@@ -136,7 +136,7 @@ class Launcher:
     def _on_startup_stop_timeout(self, signum: int, frame: Any) -> None:  # noqa: ARG002
         core = self.core
         if core is not None and core.poll() is None and self.front is None:
-            self._log("core_killed", detail=f"still starting {STARTUP_STOP_S} s after the stop request")
+            self._log("core_killed", "error", detail=f"still starting {STARTUP_STOP_S} s after the stop request")
             core.kill()
 
     def _on_hup(self, signum: int, frame: Any) -> None:  # noqa: ARG002
@@ -195,7 +195,7 @@ class Launcher:
                 if rc_core < 0:                        # killed by a signal: the shell's convention
                     rc_core = 128 - rc_core
                 if rc_core != 0:
-                    self._log("core_exited", exit_code=rc_core)
+                    self._log("core_exited", "error", exit_code=rc_core)     # an end nobody asked for
                     _wait(self.front, 5.0)          # it reports core_lost and exits by itself
                 self._stop_front(5.0)
                 return rc_core
@@ -203,7 +203,7 @@ class Launcher:
                 rc_front = self.front.returncode
                 now = time.monotonic()
                 self.restarts = [t for t in self.restarts if now - t < 60.0]
-                self._log("frontend_exited", exit_code=rc_front, restarts_last_minute=len(self.restarts))
+                self._log("frontend_exited", "warning", exit_code=rc_front, restarts_last_minute=len(self.restarts))
                 if len(self.restarts) >= RESTARTS_PER_MINUTE or rc_front == 2:
                     # it cannot bind, or keeps dying: stop the service safely
                     core.send_signal(signal.SIGTERM)
