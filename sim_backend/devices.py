@@ -87,7 +87,7 @@ class SyncGrid:
     def note(self, now: float, period_s: float) -> None:
         """A SYNC heard at `now`; `period_s` from 0x1006 (0: no lattice)."""
         if period_s <= 0.0 or period_s != self.period_s or now - self.last_heard_s > self.RESTART_S \
-                or self.anchor_s != self.anchor_s:
+                or math.isnan(self.anchor_s):
             self.anchor_s = now
             self._n = 0
         self.last_heard_s = now
@@ -111,7 +111,7 @@ class SyncGrid:
         """The sample instant of a trigger heard at `now` (`now` itself without a
         lattice, or long after the last SYNC)."""
         T = self.period_s
-        if T <= 0.0 or self.anchor_s != self.anchor_s or now - self.last_heard_s > self.RESTART_S:
+        if T <= 0.0 or math.isnan(self.anchor_s) or now - self.last_heard_s > self.RESTART_S:
             return now
         a = self.anchor_s
         return a + math.floor((now - a + 0.25 * T) / T) * T

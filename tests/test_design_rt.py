@@ -339,14 +339,15 @@ def design_cmd(env, out: Path) -> list[str]:
 def run_design_repeating_after_a_stall(emulator, out: Path, tries: int = 6) -> subprocess.CompletedProcess:
     """What a user does when `nctf design` says the record shows a device stall, that
     too many ticks were skipped by overruns, or that the interferometer sent no frame in
-    time (the emulator is a process too, and starves on a loaded 2-core machine): repeat it (the refusal itself is the tool's
-    correct answer; on a busy shared CI machine a process is stalled for tens of ms now
-    and then). The table is moved back to the start between tries; any other failure
-    fails at once. The skipped-ticks limit is raised from 3 % to 50 % and the stale-position
-    limit from 5 % to 50 %: with a CPU hog on this VM all of 6 tries skipped 3.9 % or more
-    (2026-12-17), and on 2026-12-18, without a hog (cyclictest: avg 82 us, max 4.9 ms
-    wake-up latency at 400 us), all 6 tries of a CI run skipped over 20 % or had 25 %
-    stale positions. The design's K and NCT, which the test asserts, do not depend on
+    time (the emulator is a process too, and starves on a loaded 2-core machine): repeat
+    it (the refusal itself is the tool's correct answer; on a busy shared CI machine a
+    process is stalled for tens of ms now and then). The table is moved back to the start
+    between tries; any other failure fails at once. The skipped-ticks limit is raised
+    from 3 % to 50 % and the stale-position limit from 5 % to 50 %: with a CPU hog on
+    this VM all of 6 tries skipped 3.9 % or more (2026-12-17); on 2026-12-18 (cyclictest:
+    avg 82 us, max 4.9 ms wake-up latency at 400 us) two CI runs refused all 6 tries, one
+    with a hog (25-26 % stale positions), one without (the last try: 24 % of the ticks
+    skipped). The design's K and NCT, which the test asserts, do not depend on
     either (the drive holds the current over a gap, the record says so, and the stage
     moves on meanwhile; a stale position is interpolated as a skipped tick's is: 16 %
     skipped gives the same design, test_a_record_with_many_skipped_ticks_gives_the_same_design);

@@ -544,7 +544,7 @@ def test_the_board_samples_on_the_masters_lattice_however_late_it_hears():
     assert phase == pytest.approx(20e-6, abs=2e-6)
     for k in range(2000, 2100):
         heard = t0 + k * T + rng.uniform(-60e-6, 250e-6)
-        assert g.instant(heard) == pytest.approx(t0 + k * T + g_phase(g, t0, T), abs=1e-9)
+        assert g.instant(heard) == pytest.approx(t0 + k * T + phase, abs=1e-9)
     # no SYNC for longer than RESTART_S: the moment of hearing (no lattice) ...
     quiet = t0 + 2100 * T + 2 * SyncGrid.RESTART_S
     assert g.instant(quiet) == quiet
@@ -554,10 +554,6 @@ def test_the_board_samples_on_the_masters_lattice_however_late_it_hears():
         g.note(t1 + k * T + rng.uniform(0.0, 20e-6), T)
     assert (g.anchor_s - t1) % T == pytest.approx(0.0, abs=2e-6) or (g.anchor_s - t1) % T == pytest.approx(T, abs=2e-6)
     assert SyncGrid().instant(5.0) == 5.0                # never a SYNC
-
-
-def g_phase(g, t0: float, T: float) -> float:
-    return (g.anchor_s - t0) % T
 
 
 def test_the_can_server_stamps_when_frames_arrived_not_when_it_read_them():

@@ -27,10 +27,15 @@ SOURCES = ("pyproject.toml", "README.md", "config", "controller", "hal", "driver
 pytestmark = pytest.mark.slow
 
 
-def _run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
-    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+def _check(cmd: list[str], r: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
     assert r.returncode == 0, f"{' '.join(map(str, cmd))} -> {r.returncode}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     return r
+
+
+def _run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float,
+         check: bool = True) -> subprocess.CompletedProcess:
+    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    return _check(cmd, r) if check else r
 
 
 @pytest.fixture(scope="module")
@@ -114,11 +119,11 @@ def test_demo(installed) -> None:
     gets one more run, as a user would give it. Any other fault fails at once."""
     venv, work, env = installed
     cmd = [str(venv / "bin" / "nctf"), "demo", "--out", "demo"]
-    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=240)
+    r = _run(cmd, work, env, 240, check=False)
     if r.returncode != 0 and any(m in r.stderr for m in MACHINE_FAULTS):
         print(f"\nnctf demo, first run: {r.stderr.strip()[-500:]}; running it again")
-        r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, f"{' '.join(cmd)} -> {r.returncode}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        r = _run(cmd, work, env, 240, check=False)
+    _check(cmd, r)
     assert "1 mm step:" in r.stdout and "1 mm sine:" in r.stdout
     assert (work / "demo" / "step.png").is_file()
 

@@ -459,8 +459,9 @@ def test_nctf_client_plays_a_trajectory_file(tmp_path):
 
 def test_a_ctrl_c_an_import_swallowed_still_stops_serve_before_anything_starts(tmp_path, monkeypatch):
     """tools.cli remembers every SIGINT (INTERRUPTED): a KeyboardInterrupt that some
-    library's import swallowed cannot make `nctf serve` go on and serve (one CI run: a
-    Ctrl-C 0.1 s after the start, then a service running for 20 minutes)."""
+    library's import swallowed cannot make `nctf serve` go on and serve (the guard put
+    in after a CI run's Ctrl-C 0.1 s after the start, then a service running for 20
+    minutes; that run's likelier cause, SIGINT ignored from the start, is the test below)."""
     from controller.service.launcher import Launcher
     started = []
     monkeypatch.setattr(Launcher, "start_core", lambda self: started.append(1) or False)
@@ -478,7 +479,7 @@ def test_a_ctrl_c_an_import_swallowed_still_stops_serve_before_anything_starts(t
     assert cli.interrupted()
 
 
-def test_the_command_line_takes_sigint_also_when_it_came_ignored(monkeypatch, capsys):
+def test_the_command_line_takes_sigint_also_when_it_came_ignored():
     """A shell without job control starts background commands with SIGINT ignored, and
     Python keeps it so; `nctf` installs its handler all the same (the launcher and
     `nctf design` install theirs once started: a Ctrl-C in the first second of a
@@ -493,4 +494,3 @@ def test_the_command_line_takes_sigint_also_when_it_came_ignored(monkeypatch, ca
             assert (signal.getsignal(signal.SIGINT) is cli._on_sigint) == ours, inherited
     finally:
         signal.signal(signal.SIGINT, before)
-    capsys.readouterr()

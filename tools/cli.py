@@ -30,9 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 #: SIGINTs seen by the handler below: an import that swallows the KeyboardInterrupt
-#: (a bare `except:` in some library) cannot make the process forget it: the likely
-#: cause of one CI run where a Ctrl-C 0.1 s after `nctf serve` started was lost and the
-#: launcher served for 20 minutes. Commands that start something long check it (`interrupted()`).
+#: (a bare `except:` in some library) cannot make the process forget it. Commands that
+#: start something long check it (`interrupted()`). (The CI run where a Ctrl-C 0.1 s
+#: after `nctf serve` started was lost had, more likely, SIGINT ignored from its start:
+#: see main().)
 INTERRUPTED: list[int] = []
 
 

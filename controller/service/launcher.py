@@ -168,7 +168,7 @@ class Launcher:
                     self._log("stopped_during_startup", signal=signal.Signals(self.stop_signal).name)
                     return 0
                 rc = self.core.returncode if self.core is not None else None
-                return (128 - rc if rc < 0 else rc) if rc else EXIT_STARTUP    # killed by a signal: 128 + n
+                return _shell_code(rc) if rc else EXIT_STARTUP
             self._log("core_started", pid=self.core.pid, runtime_dir=str(self.runtime_dir))
             self.start_front()
             return self._supervise()
@@ -186,14 +186,12 @@ class Launcher:
             if self.stop_signal:
                 self._log("stopping", signal=signal.Signals(self.stop_signal).name)
                 core.send_signal(self.stop_signal)       # the core reports the signal it was stopped by
-                rc = _wait(core, 15.0)
-                rc = 128 - rc if rc < 0 else rc
+                rc = _shell_code(_wait(core, 15.0))
                 self._stop_front(5.0)
                 return rc
             rc_core = core.poll()
             if rc_core is not None:
-                if rc_core < 0:                        # killed by a signal: the shell's convention
-                    rc_core = 128 - rc_core
+                rc_core = _shell_code(rc_core)
                 if rc_core != 0:
                     self._log("core_exited", "error", exit_code=rc_core)     # an end nobody asked for
                     _wait(self.front, 5.0)          # it reports core_lost and exits by itself
@@ -207,8 +205,7 @@ class Launcher:
                 if len(self.restarts) >= RESTARTS_PER_MINUTE or rc_front == 2:
                     # it cannot bind, or keeps dying: stop the service safely
                     core.send_signal(signal.SIGTERM)
-                    rc = _wait(core, 15.0)
-                    rc = 128 - rc if rc < 0 else rc
+                    rc = _shell_code(_wait(core, 15.0))
                     return rc_front or rc or 1
                 self.restarts.append(now)
                 self.start_front()
@@ -239,6 +236,11 @@ def _ignore_sigint() -> None:
     traceback; the launcher forwards the stop itself, and the core installs its handlers
     before it touches a device (found by a review)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _shell_code(rc: int) -> int:
+    """A child's return code as a shell gives it: killed by signal n -> 128 + n."""
+    return 128 - rc if rc < 0 else rc
 
 
 def _wait(p: subprocess.Popen | None, timeout_s: float) -> int:
