@@ -341,6 +341,11 @@ class CanopenDrive:
         self.applied_a = current_a
         self.plant.set_current(current_a)
 
+    def holds_between_syncs(self) -> bool:
+        """The output changes only at a SYNC (RPDO1 synchronous), so the
+        plant's input until the next SYNC is known (the emulator's plant lead)."""
+        return self.rpdo.valid and self.rpdo.trans_type <= 240
+
     def statusword(self) -> int:
         return STATUSWORD[self.state]
 

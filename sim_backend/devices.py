@@ -81,6 +81,7 @@ class SyncGrid:
         self.anchor_s = math.nan     # one lattice instant
         self.period_s = 0.0
         self.last_heard_s = -math.inf
+        self.interval_s = math.nan   # mean time between SYNCs heard
         self._off = [0.0] * self.WINDOW
         self._n = 0
 
@@ -90,6 +91,11 @@ class SyncGrid:
                 or math.isnan(self.anchor_s):
             self.anchor_s = now
             self._n = 0
+            self.interval_s = math.nan
+        elif math.isnan(self.interval_s):
+            self.interval_s = now - self.last_heard_s
+        else:                                            # EMA over ~16 SYNCs
+            self.interval_s += 0.0625 * (now - self.last_heard_s - self.interval_s)
         self.last_heard_s = now
         self.period_s = T = period_s
         if T <= 0.0:
@@ -116,6 +122,26 @@ class SyncGrid:
         a = self.anchor_s
         return a + math.floor((now - a + 0.25 * T) / T) * T
 
+    def lead(self, now: float) -> float:
+        """How far the plant's motion is already determined at `now`: the lattice
+        instant after the last SYNC heard (its current, latched at that SYNC, holds
+        until the next one), when that is ahead of `now` by at most a period; else
+        `now`. Only when that SYNC's slot is certain: heard at most T/4 after its
+        instant, and the SYNCs come every T (0x1006) on the average. A late SYNC, or a
+        master whose SYNCs do not keep 0x1006 (the tests' nominal periods), gets no lead:
+        its current then takes effect when it is heard."""
+        T = self.period_s
+        last = self.last_heard_s
+        if T <= 0.0 or math.isnan(self.anchor_s) or now - last > self.RESTART_S \
+                or not abs(self.interval_s - T) < 0.25 * T:          # (NaN: not yet known)
+            return now
+        a = self.anchor_s
+        j = math.floor((last - a + 0.125 * T) / T)
+        if last - (a + j * T) > 0.25 * T:
+            return now
+        nxt = a + (j + 1.0) * T
+        return nxt if now < nxt <= now + T else now
+
 
 def _densest_start(offsets: list[float], period_s: float, width_s: float) -> float:
     """The smallest offset of the `width_s` window, round the period, that holds the
@@ -137,11 +163,11 @@ class InterferometerBoard:
     """Answers the request bytes of docs/devices.md from the plant's interferometer count."""
 
     def __init__(self, plant: Any, faults: Faults, identity: str,
-                 sync: Callable[[float], None], emit: Callable[[bytes, float], None]) -> None:
+                 sync: Callable[[float], float], emit: Callable[[bytes, float], None]) -> None:
         self.plant = plant
         self.faults = faults
         self.identity = identity
-        self._sync = sync          # sync(now): advance the plant to `now`
+        self._sync = sync          # sync(t): advance the plant to `t` (never back); returns its time
         self._emit = emit          # emit(data, delay_s)
         self.seq = 0
         self.zero_count = 0
@@ -175,9 +201,13 @@ class InterferometerBoard:
         flt = self.faults
         if flt.sensor_silent:
             return
-        self._sync(now)
+        at_s = self.grid.instant(now)
+        # the plant to the sample instant (no further: what happens after it is not in
+        # this sample), and from where it is to the instant at its present speed (it may
+        # be there already, the emulator advances it ahead: Emulator._plant_lead)
+        t_s = self._sync(at_s if at_s < now else now)
         plant = self.plant
-        back_m = plant.velocity_m_per_s * (now - self.grid.instant(now))   # to the grid instant
+        back_m = plant.velocity_m_per_s * (t_s - at_s)
         plant.position_m -= back_m
         count = plant.count() - self.zero_count
         plant.position_m += back_m

@@ -53,6 +53,8 @@ class EmulatorConfig:
     boot_delay_s: float = field(default=0.2, metadata=rng(0.0, 10.0, "power-on / NMT reset -> boot-up message"))
     overcurrent_trip_a: float = field(default=6.5, metadata=rng(0.0, 100.0, "target beyond this -> EMCY 0x2310"))
     max_advance_s: float = field(default=1.0, metadata=rng(1e-3, 100.0, "longest single plant advance (after a stall)"))
+    plant_lead: bool = field(default=True, metadata=rng(doc="advance the plant to the next SYNC instant as soon as "
+                                                        "its current is known (Emulator._plant_lead)"))
     seed: int = field(default=0, metadata=rng(0, 2**31, "plant noise seed"))
     rt_priority: int = field(default=0, metadata=rng(0, 99, "SCHED_FIFO priority of the emulator thread (0 = normal); best effort"))
 
@@ -107,6 +109,7 @@ class Emulator:
                                   overcurrent_trip_a=cfg.overcurrent_trip_a)
         self.drive.sync_listener = self._sync_heard         # the trigger's instant (devices.py)
         self._can_rx_s = 0.0
+        self.plant_lead = cfg.plant_lead     # the `plant_lead` command switches it (benchmarks)
         self.drive.power_on(time.monotonic())
         self._can_clients: list[SocketcandClient] = []
         self._ctl_clients: dict[socket.socket, str] = {}
@@ -170,11 +173,25 @@ class Emulator:
         return s
 
     # -- plant time ----------------------------------------------------------------------------
-    def _sync(self, now: float) -> None:
+    def _sync(self, now: float) -> float:
+        """The plant to time `now` (never back: it may be ahead, _plant_lead); returns its time."""
         dt = now - self._t_last
         if dt > 0.0:
             self.plant.advance(min(dt, self.cfg.max_advance_s))
             self._t_last = now
+        return self._t_last
+
+    def _plant_lead(self, now: float) -> float:
+        """Where the plant may be advanced to while this process waits: to the next
+        SYNC instant once this period's SYNC is in (SyncGrid.lead), when the drive
+        latches its RPDO at SYNC and so holds the current until then. A trigger heard
+        after it then costs no integration: its answer is the count at hand (the
+        answer's latency is the frame's, which the driver's short timeout watches).
+        An event in between (a fault, an injected force) takes effect at the plant's
+        time, at most a period late."""
+        if not self.plant_lead or not self.drive.holds_between_syncs():
+            return now
+        return self.board.grid.lead(now)
 
     # -- outputs -----------------------------------------------------------------------------------
     def _emit_serial(self, data: bytes, delay_s: float) -> None:
@@ -347,7 +364,8 @@ class Emulator:
                 return "ok"
             if cmd == "help":
                 names = [fl.name for fl in dataclasses.fields(Faults)]
-                return "ok commands: status, clear, help, disturbance N, set_position M, " + ", ".join(f"{n} VALUE" for n in names)
+                return ("ok commands: status, clear, help, disturbance N, set_position M, plant_lead 0|1, "
+                        + ", ".join(f"{n} VALUE" for n in names))
             if cmd == "disturbance":
                 self._sync(now)
                 self.plant.disturbance_force_n = float(args[0])
@@ -355,6 +373,11 @@ class Emulator:
             if cmd == "set_position":
                 self._sync(now)
                 self.plant.reset_state(float(args[0]))
+                return "ok"
+            if cmd == "plant_lead":
+                if len(args) != 1 or args[0] not in ("0", "1"):
+                    return "error plant_lead takes 0 or 1"
+                self.plant_lead = args[0] == "1"
                 return "ok"
             fieldmap = {fl.name: fl for fl in dataclasses.fields(Faults)}
             if cmd in fieldmap:
@@ -473,7 +496,7 @@ class Emulator:
                         self._handle(key)
                     now = time.monotonic()
                 drive.on_time(now)
-                self._sync(now)
+                self._sync(self._plant_lead(now))
 
     def alive(self) -> bool:
         """The loop thread runs (False once it ended on an exception or was stopped)."""

@@ -594,3 +594,89 @@ def test_the_can_server_stamps_when_frames_arrived_not_when_it_read_them():
         c.close()
         s.close()
         srv.close()
+
+
+def test_the_plant_is_advanced_ahead_only_once_its_periods_current_is_known():
+    """SyncGrid.lead: once the SYNC of slot k is in (its current latched until the next
+    one), the plant's motion to the instant of slot k+1 is determined, and the emulator
+    integrates it then, not when the next trigger comes. Not before that SYNC is heard,
+    not after a SYNC heard late (its slot is not certain), never more than a period
+    ahead, not without a lattice, and not for a master whose SYNCs do not keep 0x1006."""
+    from sim_backend.devices import SyncGrid
+    T, t0 = 400e-6, 50.0
+    g = SyncGrid()
+    assert g.lead(1.0) == 1.0                                   # never a SYNC
+    for k in range(100):
+        g.note(t0 + k * T + 15e-6, T)
+    a = g.anchor_s
+    assert (a - t0) % T == pytest.approx(15e-6, abs=1e-9)
+    nxt = t0 + 100 * T + 15e-6                                  # slot 100's instant
+    assert g.lead(t0 + 99 * T + 60e-6) == pytest.approx(nxt, abs=1e-9)    # SYNC 99 in: to slot 100
+    late = t0 + 100 * T + 200e-6                                # slot 100's trigger came, its SYNC not yet
+    assert g.lead(late) == late                                 # its current is not known: no lead
+    g.note(t0 + 100 * T + 15e-6 + 30e-6, T)                     # SYNC 100, 30 us late
+    assert g.lead(late + 10e-6) == pytest.approx(nxt + T, abs=1e-9)       # to slot 101
+    g.note(t0 + 101 * T + 15e-6 + 250e-6, T)                    # SYNC 101 heard 250 us late
+    now = t0 + 101 * T + 300e-6
+    assert g.lead(now) == now                                   # 101's or 102's? no lead
+    quiet = t0 + 102 * T + 2 * SyncGrid.RESTART_S
+    assert g.lead(quiet) == quiet                               # the master stopped: no lattice
+    fast = SyncGrid()                                           # 0x1006 = 100 ms, a SYNC every 2 ms
+    for k in range(200):
+        fast.note(t0 + k * 2e-3, 0.1)
+    assert fast.lead(t0 + 199 * 2e-3 + 1e-4) == t0 + 199 * 2e-3 + 1e-4
+
+
+def test_the_board_samples_the_plant_at_the_lattice_instant_whenever_it_was_integrated():
+    """The board's count is the plant at the sample instant: the same count whether the
+    plant was advanced ahead to the instant (the plant lead) or is behind it when the
+    trigger is heard 90 us late (advanced to the instant, not to the moment of hearing,
+    and left there: what follows the instant is not in the sample). The stage
+    accelerating at ~0.5 m/s^2 at 4 mm/s; without noise."""
+    from drivers.interferometer_framing import decode_count
+    from sim_backend.devices import Faults, InterferometerBoard
+    from sim_backend.plant import FrictionStage
+    T, t0 = 400e-6, 10.0
+    params = StageParams()
+    counts = []
+    for lead in (True, False):
+        plant = FrictionStage(params, T, seed=0)
+        plant.reset_state(0.0)
+        plant.velocity_m_per_s = 4e-3
+        plant.set_current(1.0)
+        clock = {"t": t0}
+
+        def sync(t, plant=plant, clock=clock):
+            if t > clock["t"]:
+                plant.advance(t - clock["t"])
+                clock["t"] = t
+            return clock["t"]
+
+        out = []
+        board = InterferometerBoard(plant, Faults(), "id", sync, lambda data, delay: out.append(data))
+        board.referenced = True
+        for k in range(64):
+            board.note_sync(t0 + k * T + 20e-6, T)
+        instant = t0 + 64 * T + 20e-6
+        if lead:
+            sync(board.grid.lead(t0 + 63 * T + 80e-6))          # ahead, as the emulator's loop does
+            assert clock["t"] == pytest.approx(instant, abs=1e-12)
+        board.on_bytes(b"P", instant + 90e-6)
+        assert clock["t"] == pytest.approx(instant, abs=1e-12)  # not advanced past the instant
+        counts.append(decode_count(out[-1])[1])
+    ref = FrictionStage(params, T, seed=0)
+    ref.reset_state(0.0)
+    ref.velocity_m_per_s = 4e-3
+    ref.set_current(1.0)
+    ref.advance(64 * T + 20e-6)
+    assert counts[0] == counts[1]
+    assert abs(counts[0] - ref.count()) <= 1                    # one count: the sub-step partition
+
+
+def test_the_plant_lead_is_switched_over_the_control_port(emu):
+    """`plant_lead 0|1` (what `nctf bench drivers` compares); anything else is refused, naming it."""
+    assert emu.plant_lead is True                                # the config's default
+    assert emu.command("plant_lead 0") == "ok" and emu.plant_lead is False
+    assert emu.command("plant_lead 1") == "ok" and emu.plant_lead is True
+    assert emu.command("plant_lead yes") == "error plant_lead takes 0 or 1"
+    assert emu.plant_lead is True

@@ -12,6 +12,9 @@ same invocation in rotating blocks (so all see the same machine noise):
   after-tcp  `after` with the interferometer on the emulator's raw TCP link
              (`port = "socket://..."`, as to a serial device server) instead of its pty:
              the same board and frames, no tty layer (its kernel worker, docs/devices.md)
+  tcp-nolead `after-tcp` with the emulator's plant lead off (`plant_lead 0`): it then
+             integrates the plant over the period when the trigger arrives, in the
+             frame's latency, instead of ahead of it (Emulator._plant_lead)
   floor      no driver: one byte to a bare Python echo process on another pty, 10 back,
              waited with select() as the driver waits (the machine's cross-process
              round trip over a pty, what `after` cannot go below)
@@ -78,7 +81,8 @@ while True:
         os.write(m, frame)
 """
 
-WAYS = ("before", "raw-wait", "after", "after-tcp", "floor")
+WAYS = ("before", "raw-wait", "after", "after-tcp", "tcp-nolead", "floor")
+TCP_WAYS = ("after-tcp", "tcp-nolead")
 
 
 def _floor_tick(fd: int, rl: list[int], timeout_s: float) -> None:
@@ -99,6 +103,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
     """Run the emulator (and the floor's echo) as subprocesses and the drivers here;
     returns the figures [s]."""
     from drivers.axis import make_hw_axis
+    from sim_backend.emulator import EmulatorControl
 
     tmp = tempfile.mkdtemp(prefix="nctf-bench-")
     link = os.path.join(tmp, "ifm")
@@ -123,27 +128,34 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         # the mapping of config/hw-emulated.toml (vendor int32 current objects); generous
         # timeouts: the ways that wait measure the true latency, not a deadline
         wait_s = 5e-3
+        start_s = 0.75 * period_s      # the timeouts start-up checks against the period
         axis = make_hw_axis({
-            "interferometer": {"port": link, "frame_timeout_s": wait_s, "bad_frame_tolerance": 100},
+            "interferometer": {"port": link, "frame_timeout_s": start_s, "bad_frame_tolerance": 100},
             "amplifier": {"interface": "socketcand", "host": "127.0.0.1", "port": ready["can_port"],
-                          "channel": ready["channel"], "tpdo_deadline_s": wait_s, "tpdo_accept_late": True,
+                          "channel": ready["channel"], "tpdo_deadline_s": start_s, "tpdo_accept_late": True,
                           "step_timeout_s": 0.5,
                           "rpdo1_mapping": ["0x6040", "0x2071"], "tpdo1_mapping": ["0x6041", "0x2078"],
                           "target_a_per_lsb": 1e-6, "actual_a_per_lsb": 1e-6, "watchdog_timeout_s": 0.5,
                           "heartbeat_max_age_s": 2.0, "sdo_timeout_s": 0.5,
                           "tpdo_miss_tolerance": 100},
         })
-        axis.configure(0.02)      # nominal period for the timeout checks; the loop below is paced at period_s
+        # configured at the period the loop is paced at: the drive's 0x1006, and so the
+        # emulator's SYNC lattice (the board's sample instants), are the service's; then
+        # the frame timeout is raised so that a late answer is measured, not cut off
+        axis.configure(period_s)
+        axis.interferometer._timeout_s = wait_s
         axis.enable()
         amp = axis.amplifier
         # after-tcp: the same axis with its interferometer on the TCP link (same board)
         from drivers.config import InterferometerConfig
         from drivers.interferometer import Interferometer
         ifm_pty = axis.interferometer
-        ifm_tcp = Interferometer(InterferometerConfig(port=ready["serial_tcp"], frame_timeout_s=wait_s,
+        ifm_tcp = Interferometer(InterferometerConfig(port=ready["serial_tcp"], frame_timeout_s=start_s,
                                                       bad_frame_tolerance=100))
-        ifm_tcp.open(0.02)
+        ifm_tcp.open(period_s)
         ifm_tcp.identify()
+        ifm_tcp._timeout_s = wait_s
+        control = EmulatorControl(port=ready["control_port"])
         paths = {"before": (False, wait_s), "raw-wait": (True, wait_s), "after": (True, 0.0)}
         times: dict[str, list[float]] = {w: [] for w in WAYS}
         cpu: dict[str, list[float]] = {w: [] for w in WAYS}     # this thread's CPU time per tick
@@ -157,10 +169,11 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
             b += 1
             if len(times[way]) >= ticks:
                 continue
-            if way in paths or way == "after-tcp":
+            if way in paths or way in TCP_WAYS:
                 time.sleep(2e-3)                  # the previous block's last frames are in
-                amp.use_path(*paths["after" if way == "after-tcp" else way])
-                axis.interferometer = ifm_tcp if way == "after-tcp" else ifm_pty
+                control(f"plant_lead {0 if way == 'tcp-nolead' else 1}")
+                amp.use_path(*paths["after" if way in TCP_WAYS else way])
+                axis.interferometer = ifm_tcp if way in TCP_WAYS else ifm_pty
                 axis.interferometer.resync()      # the board numbers frames across both links
                 axis._take_fds()
             m0 = amp.missed_tpdo
@@ -196,6 +209,7 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         info = axis.describe()
         info["late_frames"] += ifm_tcp.late_frames
         ifm_tcp.close()
+        control.close()
         axis.close()
     finally:
         if echo_fd >= 0:
@@ -220,6 +234,8 @@ def bench(ticks: int = 3000, period_s: float = 400e-6, emulator_config: str | No
         out[name + "_cpu"] = _stats(cpu[name])
     out["ratio_median"] = out["after"]["median_s"] / out["before"]["median_s"]
     out["ratio_p99"] = out["after"]["p99_s"] / out["before"]["p99_s"]
+    out["lead_ratio_median"] = out["after-tcp"]["median_s"] / out["tcp-nolead"]["median_s"]
+    out["lead_ratio_p99"] = out["after-tcp"]["p99_s"] / out["tcp-nolead"]["p99_s"]
     return out
 
 
@@ -244,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
               "raw-wait": "raw socketcand path, TPDO1 of this SYNC waited in the tick",
               "after": "after: raw path, TPDO1 taken at the next tick (no CAN round trip)",
               "after-tcp": "after, the interferometer on raw TCP (socket://) instead of the pty",
+              "tcp-nolead": "after-tcp, the emulator's plant lead off",
               "floor": "floor: bare pty round trip to an echo process (no driver)"}
     for key, label in labels.items():
         r = res[key]
@@ -253,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"after / before: median {res['ratio_median']:.2f}, p99 {res['ratio_p99']:.2f}; target p99 "
           f"{TARGET_P99_S * 1e6:.0f} us, budget {res['budget_s'] * 1e6:.0f} us; late frames {res['late_frames']}, "
           f"TPDO1 not in by the next tick: {res['missed_tpdo']}")
+    print(f"plant lead (after-tcp / tcp-nolead): median {res['lead_ratio_median']:.2f}, p99 {res['lead_ratio_p99']:.2f}")
     if args.json:
         print(json.dumps(res))
     return 0
