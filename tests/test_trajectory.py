@@ -65,6 +65,39 @@ def test_buffered_interpolates_then_holds():
     assert b.sample(10.0) == 3e-6 and b.done(2e-3)
 
 
+@pytest.mark.parametrize("n", [2, 3, 4, 17, 130, 131, 132, 163, 1000, 100_000])
+def test_the_spline_is_scipys_clamped_cubic(n):
+    """spline_coefficients against an implementation no one here wrote: scipy's
+    CubicSpline(bc_type="clamped") at unit spacing, to 1e-14 of the largest coefficient,
+    for the short systems (Thomas algorithm) and the long ones (two first-order
+    recursions in blocks, images at the ends) on both sides of the switch-over; and what
+    a spline must be: through the points, at rest at both ends, slope and curvature
+    continuous at every knot."""
+    import numpy as np
+    from scipy.interpolate import CubicSpline
+
+    from controller.loop.trajectory import spline_coefficients
+    rng = np.random.default_rng(n)
+    y = np.cumsum(rng.normal(size=n)) * 1e-6 + 1e-3
+    c = spline_coefficients(y)
+    ref = CubicSpline(np.arange(n, dtype=float), y, bc_type="clamped").c[::-1]
+    assert c.shape == (4, n - 1) and c.dtype == np.dtype("<f8")
+    assert np.max(np.abs(c - ref)) <= 1e-14 * np.max(np.abs(ref))
+    end = c[0] + c[1] + c[2] + c[3]                          # p(u = 1) on each interval
+    assert np.allclose(end, y[1:], rtol=0, atol=1e-18) and np.array_equal(c[0], y[:-1])
+    assert c[1, 0] == 0.0 and abs(c[1, -1] + 2 * c[2, -1] + 3 * c[3, -1]) < 1e-18   # zero slope at both ends
+    slope_end = c[1, :-1] + 2 * c[2, :-1] + 3 * c[3, :-1]
+    curv_end = 2 * c[2, :-1] + 6 * c[3, :-1]
+    assert np.allclose(slope_end, c[1, 1:], rtol=0, atol=1e-18)
+    assert np.allclose(curv_end, 2 * c[2, 1:], rtol=0, atol=1e-18)
+
+
+def test_a_spline_needs_two_points():
+    from controller.loop.trajectory import spline_coefficients
+    with pytest.raises(ValueError, match="at least 2 points, got 1"):
+        spline_coefficients([1e-3])
+
+
 def test_filter_shift_suppresses_the_kick():
     d = FilteredDerivative(T, 1 / 220)
     d.reset(0.0)

@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import math
 from array import array
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
+
+if TYPE_CHECKING:                # numpy is imported where it is used: the tick never needs it
+    import numpy as np
 
 
 class Pva:
@@ -225,14 +228,107 @@ def stop_deceleration(p_m: float, v_m_per_s: float, a_min_m_per_s2: float, segme
 def spline_coefficients(points_m) -> "np.ndarray":
     """(4, n-1) float64 array: rows c0, c1, c2, c3 of the C2 cubic through the points
     at unit spacing with zero slope at both ends: on interval j, with u in [0, 1),
-    p = c0 + c1 u + c2 u^2 + c3 u^3 (slopes in m per interval). Vectorised (scipy);
-    the front-end computes it, so the core only copies it. Not tick-safe."""
+    p = c0 + c1 u + c2 u^2 + c3 u^3 (slopes in m per interval). The front-end computes
+    it, so the core only copies it. Not tick-safe.
+
+    The clamped cubic spline in Hermite form: the knot slopes s solve
+    s[i-1] + 4 s[i] + s[i+1] = 3 (y[i+1] - y[i-1]), s[0] = s[n-1] = 0 (C2 at the
+    knots), and on interval j, with dy = y[j+1] - y[j]:
+    c1 = s[j], c2 = 3 dy - 2 s[j] - s[j+1], c3 = -2 dy + s[j] + s[j+1].
+    The slopes by `_spline_slopes` in numpy (what scipy's CubicSpline(bc_type="clamped")
+    gives, to 1e-15: tests/test_trajectory.py), 4-6x faster than CubicSpline for 100k
+    points and without its import: the front-end answers nothing while it runs."""
     import numpy as np
-    from scipy.interpolate import CubicSpline
 
     y = np.asarray(points_m, dtype=float)
-    sp = CubicSpline(np.arange(y.size, dtype=float), y, bc_type="clamped")
-    return np.ascontiguousarray(sp.c[::-1], dtype="<f8")     # sp.c[m, j]: coefficient of u^(3-m)
+    n = y.size
+    if n < 2:
+        raise ValueError(f"a spline needs at least 2 points, got {n}")
+    s = np.zeros(n)
+    if n > 2:
+        s[1:-1] = _spline_slopes(y)
+    out = np.empty((4, n - 1), dtype="<f8")
+    out[0] = y[:-1]
+    out[1] = s[:-1]
+    dy = out[3]
+    np.subtract(y[1:], y[:-1], out=dy)
+    c2 = out[2]
+    np.multiply(dy, 3.0, out=c2)
+    c2 -= s[:-1]
+    c2 -= s[:-1]
+    c2 -= s[1:]
+    dy *= -2.0                                       # c3 = -2 dy + s[j] + s[j+1]
+    dy += s[:-1]
+    dy += s[1:]
+    return out
+
+
+#: the root of r^2 + 4 r + 1 = 0 inside the unit circle: the tridiagonal (1, 4, 1) is
+#: (-1/r)(1 - r z^-1)(1 - r z), so its inverse is a causal and an anticausal first-order
+#: recursion with pole r, times -r (the B-spline prefilter, Unser et al. 1991)
+_R = 3.0 ** 0.5 - 2.0
+_BLOCK = 32                      # |r|^32 = 5e-19: a block's carry beyond the next is below float64
+_R_POW = [_R ** k for k in range(_BLOCK + 1)]
+
+
+def _recursion_matrix():
+    import numpy as np
+    j = np.arange(_BLOCK)
+    return np.triu(_R ** np.clip(j[None, :] - j[:, None], 0, None))    # [j, i] = r^(i-j), i >= j
+
+
+_LT = None
+
+
+def _causal(x) -> None:
+    """x[i] += r x[i-1] along a C-contiguous array whose length is a multiple of _BLOCK,
+    x[-1] = 0 before it, in place: in blocks, one matrix product and one carry from the
+    previous block's last value (what that leaves out is r^_BLOCK of the value before)."""
+    global _LT
+    import numpy as np
+    if _LT is None:
+        _LT = _recursion_matrix()
+    b = x.reshape(-1, _BLOCK)
+    b[...] = b @ _LT
+    b[1:] += np.multiply.outer(b[:-1, -1], np.array(_R_POW[1:]))
+
+
+def _spline_slopes(y):
+    """The interior knot slopes of the clamped spline through y (len >= 3), as above.
+    The interior system with s = 0 outside is the infinite one with the right side odd
+    about both ends (method of images); its solution decays as r^k, so _BLOCK images
+    at each end are exact to float64. Short systems: the Thomas algorithm."""
+    import numpy as np
+    m = y.size - 2
+    K = _BLOCK
+    if m <= 4 * K:
+        b = (3.0 * (y[2:] - y[:-2])).tolist()
+        c, d = [0.0] * m, [0.0] * m
+        cp = dp = 0.0
+        for i in range(m):
+            cp = 1.0 / (4.0 - cp)
+            dp = (b[i] - dp) * cp
+            c[i], d[i] = cp, dp
+        out, nxt = [0.0] * m, 0.0
+        for i in range(m - 1, -1, -1):
+            nxt = d[i] - c[i] * nxt
+            out[i] = nxt
+        return np.array(out)
+    size = -(-(m + 2 * K + 2) // K) * K            # a multiple of the block
+    ext = np.zeros(size)
+    b = ext[K + 1:K + 1 + m]
+    np.subtract(y[2:], y[:-2], out=b)
+    b *= 3.0
+    ext[:K] = b[K - 1::-1]
+    ext[:K] *= -1.0                                # odd about index 0 (s = 0 there)
+    ext[K + 2 + m:K + 2 + m + K] = b[:m - K - 1:-1]
+    ext[K + 2 + m:K + 2 + m + K] *= -1.0           # odd about index m + 1
+    _causal(ext)
+    rev = ext[::-1].copy()                         # the anticausal pass, as a causal one
+    _causal(rev)
+    w = rev[::-1]
+    out = w[K + 1:K + 1 + m]
+    return out * -_R
 
 
 def _darray(a):

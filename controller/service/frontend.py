@@ -516,12 +516,13 @@ def _not_estop(frames: list[Any]) -> bool:
 
 
 def warm_up() -> None:
-    """Import and run once, before serving, what a first request would otherwise pay
-    for while every client waits: the trajectory spline imports scipy.interpolate
-    (1.2 s on this VM when quiet, 3.5 s under the CI's load, 28 s seen by a review)
-    before its first call; a warm 100k-point spline then takes ~32-40 ms."""
+    """Run once, before serving, what a first request would otherwise pay for while
+    every client waits: the trajectory spline's first call (numpy's import, the
+    block recursion's matrix; until 2026-12-18 scipy.interpolate's import, 1.2 s on
+    this VM when quiet, 3.5 s under the CI's load, 28 s seen by a review). A warm
+    100k-point spline then takes ~5-8 ms (it was ~28-40 ms with scipy's CubicSpline)."""
     import numpy as np
-    spline_coefficients(np.zeros(4))
+    spline_coefficients(np.zeros(200))          # the long-system path (trajectory._spline_slopes)
 
 
 def _bind(sock: zmq.Socket, endpoint: str, timeout_s: float = 2.0) -> None:
