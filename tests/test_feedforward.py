@@ -302,6 +302,30 @@ def test_feasibility_from_identified_plant(plant):
     assert "current_clamp_a" in why and "80 %" in why and "identified K" in why
 
 
+def test_a_spline_is_refused_at_its_worst_interval_as_on_the_whole_grid(plant):
+    """check_spline samples 9 points of every interval one point at a time (arrays of n,
+    not an (n, 9) grid: 52 -> 18 ms for 100k points). Its verdict, the interval it names
+    and the speed and acceleration it quotes are those of the maximum over the whole
+    (n, 9) grid of needed currents, computed here; an 80 um step-up in intervals 1700-1708 of a slow
+    3000-point trajectory is the one named."""
+    from controller.loop.trajectory import spline_coefficients
+    _, ffd, _ = plant
+    f = Feasibility.from_design(ffd.gain_m_per_s2_per_a, ffd, 6.0, 0.8)
+    dt = 1e-3
+    y = np.linspace(0.0, 1e-3, 3000)
+    y[1701:] += 10e-6 * np.arange(1, 3000 - 1700).clip(max=8)           # 80 um more in 8 ms near 1700
+    c = spline_coefficients(y)[1:]
+    u = np.linspace(0.0, 1.0, 9)[None, :]
+    v = (c[0][:, None] + u * (2.0 * c[1][:, None] + 3.0 * u * c[2][:, None])) / dt
+    a = (2.0 * c[1][:, None] + 6.0 * u * c[2][:, None]) / (dt * dt)
+    need = f.current_needed_a(v, a)
+    j, k = np.unravel_index(int(np.argmax(need)), need.shape)
+    assert need[j, k] > f.current_budget_a and 1695 <= j <= 1712      # the step-up is what is refused
+    assert f.check_spline(c[0], c[1], c[2], dt) == f.refusal(f"trajectory (spline interval {j})",
+                                                            float(v[j, k]), float(a[j, k]))
+    assert f.check_spline(c[0], c[1], c[2], 10 * dt) is None              # ten times slower: fits
+
+
 def test_service_refuses_a_move_beyond_the_amplifier_and_accepts_the_issues_moves():
     h = Harness()
     h.ticks(10)

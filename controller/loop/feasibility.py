@@ -87,10 +87,21 @@ class Feasibility:
         """A buffered trajectory's spline (trajectory.spline_coefficients): checked at 9 points
         of every interval (the acceleration is linear in an interval, so its extremes are
         at the ends; the speed's peak lies between)."""
-        c1, c2, c3 = (np.asarray(c, dtype=float)[:, None] for c in (c1, c2, c3))
-        u = np.linspace(0.0, 1.0, 9)[None, :]
-        v = (c1 + u * (2.0 * c2 + 3.0 * u * c3)) / dt_s
-        a = (2.0 * c2 + 6.0 * u * c3) / (dt_s * dt_s)
-        need = self.current_needed_a(v, a)
-        j = np.unravel_index(int(np.argmax(need)), need.shape)
-        return self.refusal(f"trajectory (spline interval {int(j[0])})", float(v[j]), float(a[j]))
+        c1, c2, c3 = (np.asarray(c, dtype=float) for c in (c1, c2, c3))
+        c2x2 = 2.0 * c2
+        # one sample point at a time over all intervals: arrays of n, not an (n, 9)
+        # broadcast (its 7 MB temporaries took 43 ms for 100k points on this VM, while
+        # the front-end answers nothing, an estop neither); the same numbers, and the
+        # same interval named (the first of the largest, as argmax over (n, 9) took it)
+        best, best_j, best_u = -np.inf, 0, 0.0
+        for u in np.linspace(0.0, 1.0, 9):
+            v = (c1 + u * (c2x2 + 3.0 * u * c3)) / dt_s
+            a = (c2x2 + 6.0 * u * c3) / (dt_s * dt_s)
+            need = self.current_needed_a(v, a)
+            j = int(np.argmax(need))
+            if need[j] > best or (need[j] == best and j < best_j):
+                best, best_j, best_u = need[j], j, u
+        u = best_u
+        v = (c1[best_j] + u * (c2x2[best_j] + 3.0 * u * c3[best_j])) / dt_s
+        a = (c2x2[best_j] + 6.0 * u * c3[best_j]) / (dt_s * dt_s)
+        return self.refusal(f"trajectory (spline interval {best_j})", float(v), float(a))
