@@ -89,18 +89,34 @@ class Feasibility:
         at the ends; the speed's peak lies between)."""
         c1, c2, c3 = (np.asarray(c, dtype=float) for c in (c1, c2, c3))
         c2x2 = 2.0 * c2
-        # one sample point at a time over all intervals: arrays of n, not an (n, 9)
-        # broadcast (its 7 MB temporaries took 43 ms for 100k points on this VM, while
-        # the front-end answers nothing, an estop neither); the same numbers, and the
-        # same interval named (the first of the largest, as argmax over (n, 9) took it)
+        # one sample point at a time over all intervals, in place in two buffers of n:
+        # not an (n, 9) broadcast (its 7 MB temporaries took 52 ms for 100k points on this
+        # VM, while the front-end answers nothing, an estop neither). The same operations
+        # in the same order as v, a and current_needed_a below, so the same numbers, and
+        # the same interval named (the first of the largest, as argmax over (n, 9) took it)
+        v = np.empty_like(c1)
+        a = np.empty_like(c1)
+        alpha, fric, gain = self.alpha_1_per_s, self.friction_m_per_s2, self.gain_m_per_s2_per_a
+        dt2 = dt_s * dt_s
         best, best_j, best_u = -np.inf, 0, 0.0
         for u in np.linspace(0.0, 1.0, 9):
-            v = (c1 + u * (c2x2 + 3.0 * u * c3)) / dt_s
-            a = (c2x2 + 6.0 * u * c3) / (dt_s * dt_s)
-            need = self.current_needed_a(v, a)
-            j = int(np.argmax(need))
-            if need[j] > best or (need[j] == best and j < best_j):
-                best, best_j, best_u = need[j], j, u
+            np.multiply(3.0 * u, c3, out=v)              # v = (c1 + u (2 c2 + 3 u c3)) / dt
+            v += c2x2
+            v *= u
+            v += c1
+            v /= dt_s
+            np.multiply(6.0 * u, c3, out=a)              # a = (2 c2 + 6 u c3) / dt^2
+            a += c2x2
+            a /= dt2
+            np.abs(a, out=a)                             # need = (|a| + alpha |v| + f) / K
+            np.abs(v, out=v)
+            v *= alpha
+            a += v
+            a += fric
+            a /= gain
+            j = int(np.argmax(a))
+            if a[j] > best or (a[j] == best and j < best_j):
+                best, best_j, best_u = a[j], j, u
         u = best_u
         v = (c1[best_j] + u * (c2x2[best_j] + 3.0 * u * c3[best_j])) / dt_s
         a = (c2x2[best_j] + 6.0 * u * c3[best_j]) / (dt_s * dt_s)
