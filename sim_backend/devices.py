@@ -113,13 +113,16 @@ class SyncGrid:
                 for j in range(m):
                     self._off[j] = (self._off[j] - q + 0.5 * T) % T - 0.5 * T
 
+    def _live(self, now: float) -> bool:
+        """A lattice, and a SYNC heard within RESTART_S of `now`."""
+        return self.period_s > 0.0 and not math.isnan(self.anchor_s) and now - self.last_heard_s <= self.RESTART_S
+
     def instant(self, now: float) -> float:
         """The sample instant of a trigger heard at `now` (`now` itself without a
         lattice, or long after the last SYNC)."""
-        T = self.period_s
-        if T <= 0.0 or math.isnan(self.anchor_s) or now - self.last_heard_s > self.RESTART_S:
+        if not self._live(now):
             return now
-        a = self.anchor_s
+        a, T = self.anchor_s, self.period_s
         return a + math.floor((now - a + 0.25 * T) / T) * T
 
     def lead(self, now: float) -> float:
@@ -131,11 +134,9 @@ class SyncGrid:
         master whose SYNCs do not keep 0x1006 (the tests' nominal periods), gets no lead:
         its current then takes effect when it is heard."""
         T = self.period_s
-        last = self.last_heard_s
-        if T <= 0.0 or math.isnan(self.anchor_s) or now - last > self.RESTART_S \
-                or not abs(self.interval_s - T) < 0.25 * T:          # (NaN: not yet known)
+        if not self._live(now) or not abs(self.interval_s - T) < 0.25 * T:   # (NaN: not yet known)
             return now
-        a = self.anchor_s
+        a, last = self.anchor_s, self.last_heard_s
         j = math.floor((last - a + 0.125 * T) / T)
         if last - (a + j * T) > 0.25 * T:
             return now
@@ -205,7 +206,7 @@ class InterferometerBoard:
         # the plant to the sample instant (no further: what happens after it is not in
         # this sample), and from where it is to the instant at its present speed (it may
         # be there already, the emulator advances it ahead: Emulator._plant_lead)
-        t_s = self._sync(at_s if at_s < now else now)
+        t_s = self._sync(min(at_s, now))
         plant = self.plant
         back_m = plant.velocity_m_per_s * (t_s - at_s)
         plant.position_m -= back_m

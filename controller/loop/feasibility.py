@@ -91,9 +91,11 @@ class Feasibility:
         c2x2 = 2.0 * c2
         # one sample point at a time over all intervals, in place in two buffers of n:
         # not an (n, 9) broadcast (its 7 MB temporaries took 52 ms for 100k points on this
-        # VM, while the front-end answers nothing, an estop neither). The same operations
-        # in the same order as v, a and current_needed_a below, so the same numbers, and
-        # the same interval named (the first of the largest, as argmax over (n, 9) took it)
+        # VM, while the front-end answers nothing, an estop neither). current_needed_a's
+        # formula written out in place (calling it allocates three arrays per point: 18
+        # against 13-15 ms); the same operations in the same order as it and the grid, so
+        # the same numbers, and the same interval named (the first of the largest, as
+        # argmax over (n, 9) took it)
         v = np.empty_like(c1)
         a = np.empty_like(c1)
         alpha, fric, gain = self.alpha_1_per_s, self.friction_m_per_s2, self.gain_m_per_s2_per_a

@@ -14,6 +14,7 @@ Times are loop times in s; positions in m, velocities in m/s, accelerations in m
 
 from __future__ import annotations
 
+import functools
 import math
 from array import array
 from typing import TYPE_CHECKING, Sequence
@@ -236,8 +237,9 @@ def spline_coefficients(points_m) -> "np.ndarray":
     knots), and on interval j, with dy = y[j+1] - y[j]:
     c1 = s[j], c2 = 3 dy - 2 s[j] - s[j+1], c3 = -2 dy + s[j] + s[j+1].
     The slopes by `_spline_slopes` in numpy (what scipy's CubicSpline(bc_type="clamped")
-    gives, to 1e-15: tests/test_trajectory.py), 4-6x faster than CubicSpline for 100k
-    points and without its import: the front-end answers nothing while it runs."""
+    gives, to 1e-14: tests/test_trajectory.py): 7.6 against 28.2 ms for 100k points
+    (docs/benchmarks.md), and without scipy's import: the front-end answers nothing while
+    it runs."""
     import numpy as np
 
     y = np.asarray(points_m, dtype=float)
@@ -268,29 +270,27 @@ def spline_coefficients(points_m) -> "np.ndarray":
 #: recursion with pole r, times -r (the B-spline prefilter, Unser et al. 1991)
 _R = 3.0 ** 0.5 - 2.0
 _BLOCK = 32                      # |r|^32 = 5e-19: a block's carry beyond the next is below float64
-_R_POW = [_R ** k for k in range(_BLOCK + 1)]
 
 
-def _recursion_matrix():
+@functools.cache
+def _recursion():
+    """(L^T, tail): L^T[j, i] = r^(i-j) for i >= j (one block of the recursion as a
+    matrix product), tail[i] = r^(i+1) (the previous block's last value into this one)."""
     import numpy as np
     j = np.arange(_BLOCK)
-    return np.triu(_R ** np.clip(j[None, :] - j[:, None], 0, None))    # [j, i] = r^(i-j), i >= j
-
-
-_LT = None
+    lt = np.triu(_R ** np.clip(j[None, :] - j[:, None], 0, None))
+    return lt, _R * lt[0]
 
 
 def _causal(x) -> None:
     """x[i] += r x[i-1] along a C-contiguous array whose length is a multiple of _BLOCK,
     x[-1] = 0 before it, in place: in blocks, one matrix product and one carry from the
     previous block's last value (what that leaves out is r^_BLOCK of the value before)."""
-    global _LT
     import numpy as np
-    if _LT is None:
-        _LT = _recursion_matrix()
+    lt, tail = _recursion()
     b = x.reshape(-1, _BLOCK)
-    b[...] = b @ _LT
-    b[1:] += np.multiply.outer(b[:-1, -1], np.array(_R_POW[1:]))
+    b[...] = b @ lt
+    b[1:] += np.multiply.outer(b[:-1, -1], tail)
 
 
 def _spline_slopes(y):

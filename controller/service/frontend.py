@@ -520,7 +520,7 @@ def warm_up() -> None:
     every client waits: the trajectory spline's first call (numpy's import, the
     block recursion's matrix; until 2026-12-18 scipy.interpolate's import, 1.2 s on
     this VM when quiet, 3.5 s under the CI's load, 28 s seen by a review). A warm
-    100k-point spline then takes ~5-8 ms (it was ~28-40 ms with scipy's CubicSpline)."""
+    100k-point spline then takes ~4-8 ms (it was ~28-40 ms with scipy's CubicSpline)."""
     import numpy as np
     spline_coefficients(np.zeros(200))          # the long-system path (trajectory._spline_slopes)
 
